@@ -1,0 +1,76 @@
+"""Preprocessed arrays cached as memory-mappable .npy files.
+
+The key hashes the index code version, the adapter's fingerprint (its version, options and the
+raw files' contents) and every protocol field that shapes the index (scoring-only fields excluded).
+A directory is written under a temporary name and renamed into place: an interrupted build
+leaves no half-written cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from benchmark.windowing import SampleIndex, TrackArrays, build_index
+
+INDEX_VERSION = "1"
+SCORING_ONLY = {"name", "description", "error_frame", "horizon", "mode", "horizon_steps"}
+
+
+def cache_root() -> Path:
+    return Path(os.environ.get("BENCH_CACHE", Path.home() / ".cache" / "bat-bench"))
+
+
+def index_key(fingerprint: str, protocol) -> str:
+    shaping = {k: v for k, v in protocol.to_dict().items() if k not in SCORING_ONLY}
+    text = json.dumps({"v": INDEX_VERSION, "data": fingerprint, "protocol": shaping}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def _save(directory: Path, tracks: TrackArrays, index: SampleIndex, meta: dict):
+    for prefix, obj in (("tracks", tracks), ("index", index)):
+        for f in fields(obj):
+            np.save(directory / f"{prefix}.{f.name}.npy", getattr(obj, f.name))
+    (directory / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
+
+
+def _load(directory: Path):
+    def read(cls, prefix):
+        return cls(**{f.name: np.load(directory / f"{prefix}.{f.name}.npy", mmap_mode="r")
+                      for f in fields(cls)})
+    meta = json.loads((directory / "meta.json").read_text())
+    return read(TrackArrays, "tracks"), read(SampleIndex, "index"), meta
+
+
+def load_or_build(adapter, data_dir, options: dict, protocol, rebuild=False, progress=True):
+    """(TrackArrays, SampleIndex, meta) from the cache, building them on a miss.
+
+    meta: {"key", "fingerprint", "recordings", "dataset_meta", "rows"}.
+    """
+    fingerprint = adapter.fingerprint(data_dir, options)
+    key = index_key(fingerprint, protocol)
+    directory = cache_root() / "index" / f"{adapter.name}-{key}"
+    if directory.is_dir() and not rebuild:
+        return _load(directory)
+    data = adapter.load(data_dir, options, progress=progress)
+    tracks, index = build_index(data, protocol, progress=progress)
+    meta = {"key": key, "fingerprint": fingerprint, "rows": int(len(tracks.frame)),
+            "recordings": {str(k): v for k, v in data.recordings.items()}, "dataset_meta_keys": sorted(data.meta)}
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=".building-"))
+    try:
+        _save(tmp, tracks, index, meta)
+        if directory.exists():
+            shutil.rmtree(directory)
+        tmp.rename(directory)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return _load(directory)

@@ -1,0 +1,180 @@
+"""The `bench` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from benchmark import registry
+from benchmark.errors import BenchError
+
+DEFAULT_DATASET = "sim-us101"
+
+
+def parse_sets(pairs) -> dict:
+    out = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise BenchError(f"--set {pair}: expected key=value")
+        key, value = pair.split("=", 1)
+        out[key.strip()] = value.strip()
+    return out
+
+
+def check_device(device: str):
+    if device.startswith("cuda"):
+        import torch
+        if not torch.cuda.is_available():
+            raise BenchError(f"--device {device}: torch reports no CUDA device on this machine")
+    elif device != "cpu":
+        raise BenchError(f"--device {device}: expected cpu or cuda[:N]")
+
+
+def cmd_run(args):
+    from benchmark.leaderboard import render_group
+    from benchmark.runner import RunConfig, run
+
+    check_device(args.device)
+    models = [m for m in args.models.split(",") if m] if args.models else registry.names("model")
+    cfg = RunConfig(models=models, dataset=args.dataset, data_dir=args.data_dir, protocol=args.protocol,
+                    sets=parse_sets(args.set), seed=args.seed, profile=args.profile, device=args.device,
+                    out=Path(args.out), rebuild_cache=args.rebuild_cache, progress=not args.no_progress,
+                    train_fraction=args.train_fraction, n_boot=args.bootstrap, force=args.force)
+    results = run(cfg)
+    print(render_group(results, "md"))
+    print(f"results written under {cfg.out}/")
+
+
+def cmd_list(args):
+    if args.kind == "protocols":
+        for name in registry.names("protocol"):
+            proto = registry.protocol(name)
+            print(f"{name}: {proto.description}")
+            for key, value in proto.to_dict().items():
+                if key not in ("name", "description"):
+                    print(f"    {key} = {value}")
+        return
+    kind = args.kind[:-1]
+    for name in registry.names(kind):
+        obj = registry.load(kind, name)
+        line = f"{name:<20} {obj.description}"
+        if kind == "dataset" and not obj.available:
+            line += f"  [unavailable: {obj.unavailable_reason}]"
+        print(line)
+
+
+def cmd_leaderboard(args):
+    from benchmark.leaderboard import write_leaderboards
+    from benchmark.results import load_results
+
+    runs = Path(args.runs)
+    if not runs.is_dir():
+        raise BenchError(f"{runs}: no such directory (expected stored results from `bench run`)")
+    results = load_results(runs)
+    if not results:
+        raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+    for path in write_leaderboards(results, Path(args.out)):
+        print(path)
+
+
+def cmd_perf(args):
+    from benchmark.perf import run_perf
+
+    for fig in run_perf(rows=args.rows, only=args.only):
+        if args.json:
+            print(json.dumps(fig), flush=True)
+        else:
+            extra = ""
+            if fig.get("ratio") is not None:
+                extra = f"  (baseline {fig['baseline']:.4g}, ratio {fig['ratio']:.1f}x)"
+            print(f"{fig['name']}: {fig['value']:.4g} {fig['unit']}{extra}", flush=True)
+
+
+def cmd_data(args):
+    if args.data_cmd == "simulate":
+        from benchmark.data.sumo_sim import DEFAULT_MINUTES, simulate
+        minutes = DEFAULT_MINUTES if args.minutes is None else args.minutes
+        meta = simulate(Path(args.out), minutes=minutes, seed=args.seed, progress=not args.no_progress)
+        print(f"simulated {minutes:g} min (seed {args.seed}, SUMO {meta.get('sumo_version', '?')}) into {args.out}")
+    elif args.data_cmd == "stats":
+        from benchmark.data.stats import dataset_stats, format_stats
+        adapter = registry.dataset(args.dataset)
+        if not adapter.available:
+            raise BenchError(f"dataset '{args.dataset}' is not available: {adapter.unavailable_reason}")
+        data = adapter.load(args.data_dir, parse_sets(args.set), progress=not args.no_progress)
+        print(format_stats(dataset_stats(data)))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="bench", description="BAT-Bench: highway trajectory prediction benchmark")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    r = sub.add_parser("run", help="train and evaluate models, print paper-style tables")
+    r.add_argument("--models", help="comma-separated model names (default: every registered model)")
+    r.add_argument("--dataset", default=DEFAULT_DATASET)
+    r.add_argument("--data-dir")
+    r.add_argument("--protocol", default="deo2018")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="protocol field, dataset option, or MODEL.option (repeatable)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--profile", choices=("quick", "paper"), default="quick")
+    r.add_argument("--device", default="cpu")
+    r.add_argument("--out", default="runs")
+    r.add_argument("--train-fraction", type=float, default=1.0)
+    r.add_argument("--bootstrap", type=int, default=200, help="bootstrap resamples for the 95%% interval")
+    r.add_argument("--rebuild-cache", action="store_true")
+    r.add_argument("--force", action="store_true", help="redo models whose results already exist")
+    r.add_argument("--no-progress", action="store_true")
+    r.set_defaults(func=cmd_run)
+
+    ls = sub.add_parser("list", help="list registered models, datasets or protocols")
+    ls.add_argument("kind", choices=("models", "datasets", "protocols"))
+    ls.set_defaults(func=cmd_list)
+
+    lb = sub.add_parser("leaderboard", help="render stored results as Markdown and LaTeX tables")
+    lb.add_argument("--runs", default="runs")
+    lb.add_argument("--out", default="leaderboards")
+    lb.set_defaults(func=cmd_leaderboard)
+
+    pf = sub.add_parser("perf", help="performance figures, one per line")
+    pf.add_argument("--json", action="store_true")
+    pf.add_argument("--rows", type=int, default=1_000_000, help="raw rows of the generated indexing input")
+    pf.add_argument("--only", help="comma-separated figure groups (core, immkf, graph, neural)")
+    pf.set_defaults(func=cmd_perf)
+
+    d = sub.add_parser("data", help="dataset tools")
+    dsub = d.add_subparsers(dest="data_cmd", required=True)
+    sim = dsub.add_parser("simulate", help="simulate the US-101-like highway with SUMO")
+    sim.add_argument("--out", required=True)
+    sim.add_argument("--minutes", type=float, default=None)
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--no-progress", action="store_true")
+    st = dsub.add_parser("stats", help="dataset report")
+    st.add_argument("--dataset", default=DEFAULT_DATASET)
+    st.add_argument("--data-dir")
+    st.add_argument("--set", action="append", metavar="KEY=VALUE")
+    st.add_argument("--no-progress", action="store_true")
+    d.set_defaults(func=cmd_data)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except BenchError as exc:
+        print(f"bench: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except BrokenPipeError:                 # output piped into `head` and closed
+        sys.stderr.close()
+        return 0
+    except KeyboardInterrupt:
+        print("bench: interrupted; finished results are kept", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,225 @@
+"""The contracts between the core and every model: `Batch` in, `Prediction` out.
+
+A model never sees raw files or track tables. It receives `Batch` objects gathered by the
+protocol's windowing (positions in metres relative to the ego at the prediction time t, axis 0 =
+lateral x, axis 1 = longitudinal y) and returns a `Prediction`: a Gaussian mixture per future step.
+"""
+
+from __future__ import annotations
+
+import pickle
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Optional
+
+import numpy as np
+
+
+@dataclass
+class Batch:
+    """B samples gathered from a sample index (all numpy arrays).
+
+    hist     (B, H, 2) float32  ego history, metres relative to the ego at t (last point = 0)
+    fut      (B, T, 2) float32  ego future at the protocol's steps, same frame; 0 where masked
+    fut_mask (B, T)    bool     True where the future step exists
+    nbrs     (B, G, H, 2) float32 neighbour histories relative to the EGO at t; 0 where masked
+    nbr_mask (B, G)    bool     True where grid cell g holds a neighbour with a full history
+    lat      (B,)      int64    lateral maneuver label, 0-based (0 keep, 1 left, 2 right)
+    lon      (B,)      int64    longitudinal maneuver label, 0-based (0 normal, 1 brake, 2 accel)
+    subset   (B,)      int8     maneuver subset code (see benchmark.protocol.SUBSETS)
+    ids      (B, 3)    int64    (recording, vehicle_id, frame) of the ego at t
+    index    (B,)      int64    position of each sample in its sample set
+    """
+
+    hist: np.ndarray
+    fut: np.ndarray
+    fut_mask: np.ndarray
+    nbrs: np.ndarray
+    nbr_mask: np.ndarray
+    lat: np.ndarray
+    lon: np.ndarray
+    subset: np.ndarray
+    ids: np.ndarray
+    index: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.hist)
+
+
+class PredictionError(ValueError):
+    """A model returned arrays that break the Prediction contract."""
+
+
+@dataclass
+class Prediction:
+    """A K-mode bivariate Gaussian mixture per future step for N samples.
+
+    mu        (N, K, T, 2) float  mean position, metres, same frame as Batch.fut
+    sigma     (N, K, T, 2) float  standard deviations (> 0), metres
+    rho       (N, K, T)    float  correlation in (-1, 1)
+    probs     (N, K)       float  mode probabilities, each row sums to 1
+    lat_probs (N, L)       float  optional predicted lateral maneuver probabilities
+    lon_probs (N, M)       float  optional predicted longitudinal maneuver probabilities
+    mode_maneuvers (K, 2)  int    optional (lat, lon) class of each mode, 0-based
+    extras    dict                optional per-sample arrays (e.g. attention weights)
+    """
+
+    mu: np.ndarray
+    sigma: np.ndarray
+    rho: np.ndarray
+    probs: np.ndarray
+    lat_probs: Optional[np.ndarray] = None
+    lon_probs: Optional[np.ndarray] = None
+    mode_maneuvers: Optional[np.ndarray] = None
+    extras: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.validate()
+
+    @property
+    def shape(self):
+        """(N, K, T)."""
+        return self.mu.shape[:3]
+
+    def validate(self, n: Optional[int] = None, steps: Optional[int] = None) -> "Prediction":
+        """Raise PredictionError unless every array has the documented shape and range."""
+        if self.mu.ndim != 4 or self.mu.shape[-1] != 2:
+            raise PredictionError(f"mu must be (N, K, T, 2), got {self.mu.shape}")
+        N, K, T = self.mu.shape[:3]
+        if n is not None and N != n:
+            raise PredictionError(f"expected {n} samples, got {N}")
+        if steps is not None and T != steps:
+            raise PredictionError(f"expected {steps} future steps, got {T}")
+        _expect(self.sigma, (N, K, T, 2), "sigma")
+        _expect(self.rho, (N, K, T), "rho")
+        _expect(self.probs, (N, K), "probs")
+        for name in ("mu", "sigma", "rho", "probs"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise PredictionError(f"{name} has non-finite values")
+        if np.any(self.sigma <= 0):
+            raise PredictionError("sigma must be > 0")
+        if np.any(np.abs(self.rho) >= 1):
+            raise PredictionError("rho must lie in (-1, 1)")
+        if np.any(self.probs < 0) or not np.allclose(self.probs.sum(1), 1.0, atol=1e-4):
+            raise PredictionError("probs must be >= 0 and sum to 1 over modes")
+        for name in ("lat_probs", "lon_probs"):
+            p = getattr(self, name)
+            if p is not None and (p.ndim != 2 or len(p) != N or not np.allclose(p.sum(1), 1, atol=1e-4)):
+                raise PredictionError(f"{name} must be (N, C) rows summing to 1")
+        if self.mode_maneuvers is not None:
+            _expect(self.mode_maneuvers, (K, 2), "mode_maneuvers")
+        return self
+
+    @classmethod
+    def concatenate(cls, parts: list["Prediction"]) -> "Prediction":
+        """Join predictions of consecutive batches along the sample axis."""
+        def cat(name):
+            arrs = [getattr(p, name) for p in parts]
+            return None if arrs[0] is None else np.concatenate(arrs)
+        extras = {k: np.concatenate([p.extras[k] for p in parts]) for k in parts[0].extras}
+        return cls(cat("mu"), cat("sigma"), cat("rho"), cat("probs"), cat("lat_probs"),
+                   cat("lon_probs"), parts[0].mode_maneuvers, extras)
+
+
+def _expect(arr, shape, name):
+    if arr.shape != shape:
+        raise PredictionError(f"{name} must have shape {shape}, got {arr.shape}")
+
+
+class SampleSet(ABC):
+    """A split (train, val or test) of windowed samples that can gather batches."""
+
+    @abstractmethod
+    def __len__(self) -> int: ...
+
+    @abstractmethod
+    def gather(self, indices: np.ndarray) -> Batch:
+        """Batch of the samples at `indices` (positions 0..len-1)."""
+
+    def batches(self, batch_size: int, shuffle: bool = False,
+                rng: Optional[np.random.Generator] = None) -> Iterator[Batch]:
+        """Every sample once, in order or shuffled with `rng`; the last batch may be smaller."""
+        order = np.arange(len(self))
+        if shuffle:
+            order = (rng or np.random.default_rng()).permutation(order)
+        for start in range(0, len(order), batch_size):
+            yield self.gather(order[start:start + batch_size])
+
+
+@dataclass
+class FitContext:
+    """What a model may know about the run besides its data.
+
+    protocol: benchmark.protocol.Protocol; profile: 'quick' | 'paper'; device: torch device string;
+    workdir: a directory for checkpoints that survives an interrupted run (resume from it);
+    options: model options from `--set MODEL.key=value` (already stripped of the prefix).
+    """
+
+    protocol: Any
+    profile: str = "quick"
+    device: str = "cpu"
+    seed: int = 0
+    workdir: Optional[Path] = None
+    progress: bool = True
+    train_fraction: float = 1.0
+    options: dict = field(default_factory=dict)
+
+
+class Predictor(ABC):
+    """The estimator contract (scikit-learn style): construct, `fit`, then `predict`.
+
+    Subclasses set `name` and `description`, implement fit / predict / get_state / set_state.
+    Construction takes the FitContext so `predict` works after `load` without a `fit`.
+    """
+
+    name: str = "?"
+    description: str = ""
+    # options that make the model small and fast enough for the registry-driven test
+    tiny_options: dict = {}
+
+    def __init__(self, context: FitContext):
+        self.context = context
+
+    @abstractmethod
+    def fit(self, train: SampleSet, val: SampleSet) -> "Predictor": ...
+
+    @abstractmethod
+    def predict(self, batch: Batch) -> Prediction: ...
+
+    @abstractmethod
+    def get_state(self) -> dict:
+        """Everything `set_state` needs to reproduce predictions (picklable)."""
+
+    @abstractmethod
+    def set_state(self, state: dict) -> None: ...
+
+    def save(self, path: Path) -> None:
+        path = Path(path)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        with open(tmp, "wb") as fh:
+            pickle.dump({"model": self.name, "state": self.get_state()}, fh)
+        tmp.replace(path)
+
+    def load(self, path: Path) -> "Predictor":
+        with open(path, "rb") as fh:
+            blob = pickle.load(fh)
+        if blob["model"] != self.name:
+            raise ValueError(f"{path} holds a '{blob['model']}' model, not '{self.name}'")
+        self.set_state(blob["state"])
+        return self
+
+
+class ArraySampleSet(SampleSet):
+    """A SampleSet held as one in-memory Batch (for tests and small synthetic data)."""
+
+    def __init__(self, batch: Batch):
+        self.batch = batch
+
+    def __len__(self) -> int:
+        return len(self.batch)
+
+    def gather(self, indices: np.ndarray) -> Batch:
+        idx = np.asarray(indices, dtype=np.int64)
+        arrays = {f: getattr(self.batch, f)[idx] for f in Batch.__dataclass_fields__ if f != "index"}
+        return Batch(**arrays, index=idx)

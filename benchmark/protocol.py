@@ -1,0 +1,142 @@
+"""Evaluation protocols: every choice that shapes the numbers, in one frozen dataclass.
+
+The preset `deo2018` reproduces the CS-LSTM reference pipeline (Deo & Trivedi 2018) for NGSIM,
+with the keep / merge / left / right test subsets of Hasan et al. A protocol is stored in full in
+every result, and its name is printed in every table caption.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from benchmark.errors import BenchError, UnknownName
+
+FT = 0.3048  # metres per foot, used only to state the feet-defined presets in metres
+
+SUBSETS = ("keep", "merge", "left", "right")  # codes 0..3 in the sample index
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Windowing, labelling, splitting and scoring rules. Lengths in metres, times in frames.
+
+    Frames are at the dataset's native rate `rate_hz`; windows step by `downsample` frames.
+    """
+
+    name: str = "deo2018"
+    description: str = "CS-LSTM reference protocol (Deo & Trivedi 2018), NGSIM"
+    rate_hz: float = 10.0
+    downsample: int = 2
+    hist_frames: int = 30          # t_h: history covers t - hist_frames .. t
+    fut_frames: int = 50           # t_f: future covers t + downsample .. t + fut_frames
+    horizon_steps: tuple = (4, 9, 14, 19, 24)   # 0-based future steps reported as 1..5 s
+    # sample filter: track's (min_past_rows+1)-th frame <= t and its last frame > t + min_future_frames
+    min_past_rows: int = 30
+    min_future_frames: int = 1
+    # split by vehicle id within each recording: id <= round(f1*max) train, <= round(f2*max) val
+    split_rule: str = "vehicle-id-fraction"
+    split_fractions: tuple = (0.7, 0.8)
+    # neighbour grid: lanes (left, same, right) x longitudinal cells
+    neighbor_layout: str = "lane-grid"
+    grid_lanes: int = 3
+    grid_cells: int = 13
+    grid_cell_m: float = 15 * FT
+    grid_range_m: float = 90 * FT
+    # lateral label: lane change within +-lat_window rows; longitudinal: speed ratio over windows
+    lat_rule: str = "lane-window"
+    lat_window: int = 40
+    lon_rule: str = "speed-ratio"
+    lon_past: int = 30
+    lon_future: int = 50
+    brake_ratio: float = 0.8
+    accel_ratio: float = 0.0       # 0 = no accelerate class; 1.25 in STDAN / BAT
+    num_lat: int = 3
+    num_lon: int = 2
+    # lanes: every lane >= collapse_from becomes collapse_from, for the named locations
+    lane_collapse: dict = field(default_factory=lambda: {"us-101": 6})
+    merging_lane: dict = field(default_factory=lambda: {"us-101": 6, "i-80": 7})
+    # maneuver subsets (Hasan et al.): lane of the last row among rows t+2 .. t+51 vs lane at t
+    subset_rule: str = "hasan-last-future-lane"
+    subset_first: int = 2
+    subset_last: int = 51
+    # scoring
+    error_frame: str = "cartesian"     # cartesian | polar
+    horizon: str = "point"             # point | window
+    mode: str = "predicted"            # predicted | oracle | best-of-k
+
+    @property
+    def hist_len(self) -> int:
+        return self.hist_frames // self.downsample + 1
+
+    @property
+    def fut_len(self) -> int:
+        return self.fut_frames // self.downsample
+
+    @property
+    def num_neighbors(self) -> int:
+        return self.grid_lanes * self.grid_cells
+
+    @property
+    def dt(self) -> float:
+        """Seconds between two consecutive window points."""
+        return self.downsample / self.rate_hz
+
+    @property
+    def horizons_s(self) -> list:
+        return [round((s + 1) * self.dt, 6) for s in self.horizon_steps]
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    def replace(self, **changes) -> "Protocol":
+        return dataclasses.replace(self, **changes)
+
+
+PRESETS: dict[str, Protocol] = {
+    "deo2018": Protocol(),
+}
+
+
+def get_protocol(name: str) -> Protocol:
+    if name not in PRESETS:
+        raise UnknownName("protocol", name, PRESETS)
+    return PRESETS[name]
+
+
+def parse_value(text: str, current: Any) -> Any:
+    """Parse `text` to the type of `current` (a protocol field's present value)."""
+    if isinstance(current, bool):
+        if text.lower() in ("1", "true", "yes"):
+            return True
+        if text.lower() in ("0", "false", "no"):
+            return False
+        raise ValueError("expected true or false")
+    if isinstance(current, int):
+        return int(text)
+    if isinstance(current, float):
+        return float(text)
+    if isinstance(current, tuple):
+        kind = type(current[0]) if current else float
+        return tuple(kind(v) for v in text.split(",") if v != "")
+    if isinstance(current, dict):
+        pairs = [p.split(":") for p in text.split(",") if p]
+        return {k: int(v) for k, v in pairs}
+    return text
+
+
+def with_overrides(protocol: Protocol, overrides: dict[str, str]) -> Protocol:
+    """Apply `--set key=value` overrides that name protocol fields; others are ignored here."""
+    fields = {f.name: f for f in dataclasses.fields(protocol)}
+    changes = {}
+    for key, text in overrides.items():
+        if key not in fields:
+            continue
+        try:
+            changes[key] = parse_value(text, getattr(protocol, key))
+        except ValueError as exc:
+            raise BenchError(f"--set {key}={text}: {exc}") from None
+    if changes and "name" not in changes:
+        changes["name"] = protocol.name + "+" + ",".join(f"{k}={overrides[k]}" for k in changes)
+    return dataclasses.replace(protocol, **changes)

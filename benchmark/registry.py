@@ -1,0 +1,73 @@
+"""Registries of models, datasets and protocols, all through entry points.
+
+Built-ins register in this package's pyproject.toml exactly as a third-party package would:
+
+    [project.entry-points."bench.models"]
+    mymodel = "mypackage.module:MyPredictor"      # a benchmark.contracts.Predictor subclass
+
+Groups: `bench.models` (Predictor subclasses), `bench.datasets` (DatasetAdapter subclasses),
+`bench.protocols` (Protocol instances).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from importlib.metadata import entry_points
+
+from benchmark.errors import BenchError, UnknownName
+
+GROUPS = {"model": "bench.models", "dataset": "bench.datasets", "protocol": "bench.protocols"}
+
+
+@lru_cache(maxsize=None)
+def _entry_points(kind: str) -> dict:
+    return {ep.name: ep for ep in entry_points(group=GROUPS[kind])}
+
+
+def names(kind: str) -> list[str]:
+    """Registered names of one kind, sorted."""
+    found = set(_entry_points(kind))
+    if kind == "protocol":
+        from benchmark.protocol import PRESETS
+        found |= set(PRESETS)
+    return sorted(found)
+
+
+def load(kind: str, name: str):
+    """The registered object, or UnknownName listing the valid names (exit 2 in the CLI)."""
+    if kind == "protocol":
+        from benchmark.protocol import PRESETS
+        if name in PRESETS:
+            return PRESETS[name]
+    eps = _entry_points(kind)
+    if name not in eps:
+        raise UnknownName(kind, name, names(kind))
+    try:
+        obj = eps[name].load()
+    except Exception as exc:  # a broken plugin must say which one
+        raise BenchError(f"{kind} '{name}' ({eps[name].value}) failed to load: {exc}") from exc
+    _check(kind, name, obj)
+    return obj
+
+
+def _check(kind, name, obj):
+    from benchmark.contracts import Predictor
+    from benchmark.data.base import DatasetAdapter
+    from benchmark.protocol import Protocol
+
+    expected = {"model": Predictor, "dataset": DatasetAdapter, "protocol": Protocol}[kind]
+    ok = isinstance(obj, expected) if kind == "protocol" else isinstance(obj, type) and issubclass(obj, expected)
+    if not ok:
+        raise BenchError(f"{kind} '{name}' is registered as {obj!r}, not a {expected.__name__}")
+
+
+def model(name: str):
+    return load("model", name)
+
+
+def dataset(name: str):
+    return load("dataset", name)()
+
+
+def protocol(name: str):
+    return load("protocol", name)

@@ -1,0 +1,170 @@
+"""Train and evaluate registered models on one dataset under one protocol.
+
+Each finished model's result is written at once (atomically), so an interrupted run keeps what it
+had finished; a rerun with the same configuration reuses those results unless `force`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from benchmark import registry
+from benchmark.cache import cache_root, load_or_build
+from benchmark.contracts import FitContext
+from benchmark.errors import BadInput, BenchError
+from benchmark.protocol import with_overrides
+from benchmark.results import config_key, provenance, result_path, write_json
+from benchmark.scoring import SampleScores, score_batch, summarise
+from benchmark.windowing import split_sets
+
+import dataclasses
+
+EVAL_BATCH = 2048
+
+
+@dataclass
+class RunConfig:
+    models: list
+    dataset: str
+    data_dir: str | None = None
+    protocol: str = "deo2018"
+    sets: dict = field(default_factory=dict)
+    seed: int = 0
+    profile: str = "quick"
+    device: str = "cpu"
+    out: Path = Path("runs")
+    rebuild_cache: bool = False
+    progress: bool = True
+    train_fraction: float = 1.0
+    n_boot: int = 200
+    force: bool = False
+
+
+def sort_overrides(sets: dict, models: list, adapter, protocol):
+    """Split `--set` pairs into (protocol, dataset, {model: options}) or raise naming the bad key."""
+    protocol_fields = {f.name for f in dataclasses.fields(protocol)}
+    proto, data, per_model = {}, {}, {m: {} for m in models}
+    for key, value in sets.items():
+        if "." in key:
+            prefix, option = key.split(".", 1)
+            targets = [m for m in models if m == prefix or m.startswith(prefix + "-")]
+            if not targets:
+                raise BenchError(f"--set {key}: no model in this run is named '{prefix}' ({', '.join(models)})")
+            for m in targets:
+                per_model[m][option] = value
+        elif key in protocol_fields:
+            proto[key] = value
+        elif key in getattr(adapter, "option_names", ()):
+            data[key] = value
+        else:
+            valid = sorted(protocol_fields | set(getattr(adapter, "option_names", ())))
+            raise BenchError(f"--set {key}: not a protocol field, a {adapter.name} option or MODEL.option; "
+                             f"valid keys: {', '.join(valid)}")
+    return proto, data, per_model
+
+
+def train_subset(train, fraction: float, seed: int):
+    """A seeded random `fraction` of the training samples (the paper's 25 % runs)."""
+    if not 0 < fraction <= 1:
+        raise BenchError(f"--train-fraction {fraction}: expected a number in (0, 1]")
+    if fraction == 1:
+        return train
+    rng = np.random.default_rng(seed)
+    keep = np.sort(rng.permutation(len(train))[: max(1, int(round(fraction * len(train))))])
+    return train.subset(keep)
+
+
+def evaluate(predictor, test, protocol, progress=True) -> tuple[SampleScores, float]:
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    parts = []
+    batches = test.batches(EVAL_BATCH)
+    total = -(-len(test) // EVAL_BATCH)
+    for batch in tqdm(batches, total=total, desc=f"evaluating {predictor.name}", disable=not progress):
+        parts.append(score_batch(predictor.predict(batch), batch, protocol))
+    return SampleScores.concatenate(parts), time.perf_counter() - start
+
+
+def check_usable(tracks, index, meta, protocol):
+    """BadInput naming the source file of any recording that yields no sample."""
+    with_samples = set(np.unique(np.asarray(tracks.recording)[np.asarray(index.row)]).tolist())
+    for number, info in sorted(meta["recordings"].items(), key=lambda kv: int(kv[0])):
+        if int(number) not in with_samples:
+            raise BadInput(info.get("source", f"recording {number}"),
+                           f"no usable vehicle: none has {protocol.min_past_rows + 1} rows (3 s of history "
+                           "at 10 Hz) and a later frame")
+
+
+def prepare(cfg: RunConfig):
+    """(protocol, adapter, dataset options, per-model options, splits, cache meta)."""
+    adapter = registry.dataset(cfg.dataset)
+    if not adapter.available:
+        raise BenchError(f"dataset '{cfg.dataset}' is not available: {adapter.unavailable_reason}")
+    base = registry.protocol(cfg.protocol)
+    proto_sets, data_options, model_options = sort_overrides(cfg.sets, cfg.models, adapter, base)
+    protocol = with_overrides(base, proto_sets)
+    tracks, index, meta = load_or_build(adapter, cfg.data_dir, data_options, protocol,
+                                        rebuild=cfg.rebuild_cache, progress=cfg.progress)
+    check_usable(tracks, index, meta, protocol)
+    splits = split_sets(tracks, index, protocol)
+    for name, split in splits.items():
+        if len(split) == 0:
+            raise BenchError(f"dataset '{cfg.dataset}': the {name} split has no samples under {protocol.name}")
+    return protocol, adapter, data_options, model_options, splits, meta
+
+
+def run(cfg: RunConfig) -> list[dict]:
+    """Fit and score every model of `cfg`; return the result dicts (also written under cfg.out)."""
+    for name in cfg.models:
+        registry.model(name)                      # fail on a bad name before any work
+    protocol, adapter, data_options, model_options, splits, meta = prepare(cfg)
+    train = train_subset(splits["train"], cfg.train_fraction, cfg.seed)
+    results = []
+    for name in cfg.models:
+        key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, meta["fingerprint"],
+                         model_options[name], cfg.train_fraction)
+        draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(),
+                 "profile": cfg.profile, "seed": cfg.seed}
+        path = result_path(cfg.out, draft)
+        if path.exists() and not cfg.force:
+            old = json.loads(path.read_text())
+            if old.get("config_key") == key:
+                print(f"{name}: reusing {path} (same configuration; --force to redo)")
+                results.append(old)
+                continue
+        results.append(run_model(cfg, name, protocol, model_options[name], train, splits, meta, key, path))
+    return results
+
+
+def run_model(cfg, name, protocol, options, train, splits, meta, key, path) -> dict:
+    cls = registry.model(name)
+    workdir = cache_root() / "checkpoints" / f"{name}-{key}"
+    workdir.mkdir(parents=True, exist_ok=True)
+    ctx = FitContext(protocol=protocol, profile=cfg.profile, device=cfg.device, seed=cfg.seed,
+                     workdir=workdir, progress=cfg.progress, train_fraction=cfg.train_fraction,
+                     options=options)
+    predictor = cls(ctx)
+    start = time.perf_counter()
+    predictor.fit(train, splits["val"])
+    train_seconds = time.perf_counter() - start
+    scores, eval_seconds = evaluate(predictor, splits["test"], protocol, cfg.progress)
+    result = {
+        "kind": "bench-result", "schema": 1, "config_key": key,
+        "model": name, "model_description": cls.description, "model_options": options,
+        "dataset": cfg.dataset, "data_fingerprint": meta["fingerprint"], "data_dir": cfg.data_dir,
+        "protocol": protocol.to_dict(), "profile": cfg.profile, "seed": cfg.seed,
+        "device": cfg.device, "train_fraction": cfg.train_fraction,
+        "horizons_s": protocol.horizons_s,
+        "samples": {s: len(v) for s, v in splits.items()} | {"train_used": len(train)},
+        "splits": summarise(scores, protocol, n_boot=cfg.n_boot, seed=cfg.seed),
+        "train_seconds": round(train_seconds, 3), "eval_seconds": round(eval_seconds, 3),
+        "provenance": provenance(),
+    }
+    write_json(path, result)
+    return result

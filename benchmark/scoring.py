@@ -1,0 +1,97 @@
+"""Scoring a model's test predictions under a protocol, per maneuver subset.
+
+`score_batch` turns one batch's Prediction into per-sample arrays; `summarise` reduces them with
+the metric kernels to the result layout {subset: {n, rmse_m, nll, ...}} with lists aligned with
+the protocol's horizons.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from benchmark import metrics
+from benchmark.contracts import Batch, Prediction
+from benchmark.protocol import SUBSETS, Protocol
+
+
+@dataclass
+class SampleScores:
+    """Per-sample arrays for N samples and T steps (float64 / bool / int8).
+
+    sq (N, T) squared error of the scored mode in the protocol's error frame; nll (N, T) mixture
+    NLL in nats (m^-2); mask (N, T); subset (N,); min_ade, min_fde (N,) over all K modes;
+    lat_hit, lon_hit (N,) maneuver classification hits (NaN when the model predicts none).
+    """
+
+    sq: np.ndarray
+    nll: np.ndarray
+    mask: np.ndarray
+    subset: np.ndarray
+    min_ade: np.ndarray
+    min_fde: np.ndarray
+    lat_hit: np.ndarray
+    lon_hit: np.ndarray
+
+    @classmethod
+    def concatenate(cls, parts):
+        return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)))
+
+
+def score_batch(pred: Prediction, batch: Batch, protocol: Protocol) -> SampleScores:
+    pred.validate(n=len(batch), steps=protocol.fut_len)
+    fut, mask = batch.fut.astype(np.float64), batch.fut_mask
+    mu = pred.mu.astype(np.float64)
+    ade = metrics.mode_ade(mu, fut, mask)
+    mode = metrics.select_mode(pred.probs, protocol.mode, pred.mode_maneuvers, batch.lat, batch.lon, ade)
+    chosen = mu[np.arange(len(batch)), mode]
+    nll = metrics.mixture_nll(mu, pred.sigma.astype(np.float64), pred.rho.astype(np.float64),
+                              pred.probs.astype(np.float64), fut)
+
+    def hits(probs, labels):
+        return np.full(len(batch), np.nan) if probs is None else (probs.argmax(1) == labels).astype(float)
+
+    return SampleScores(
+        sq=metrics.frame_errors(chosen, fut, protocol.error_frame), nll=nll, mask=mask,
+        subset=batch.subset, min_ade=ade.min(1), min_fde=metrics.final_displacement(mu, fut, mask).min(1),
+        lat_hit=hits(pred.lat_probs, batch.lat), lon_hit=hits(pred.lon_probs, batch.lon))
+
+
+def _clean(values):
+    return [None if not np.isfinite(v) else round(float(v), 6) for v in values]
+
+
+def summarise_group(s: SampleScores, protocol: Protocol, n_boot: int, seed: int) -> dict:
+    steps, rule = protocol.horizon_steps, protocol.horizon
+    sq_sum, count = metrics.masked_sums(s.sq, s.mask)
+    nll_sum, _ = metrics.masked_sums(s.nll, s.mask)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nll_step = np.where(count > 0, nll_sum / np.maximum(count, 1), np.nan)
+    low, high = metrics.bootstrap_rmse(s.sq, s.mask, steps, rule, n_boot, seed)
+    n = len(s.sq)
+    out = {
+        "n": [int(count[k]) for k in steps] if rule == "point" else
+             [int(count[a + 1:b + 1].min()) for a, b in zip([-1] + list(steps)[:-1], steps)],
+        "n_samples": n,
+        "rmse_m": _clean(metrics.at_horizons(metrics.rmse_from_sums(sq_sum, count), steps, rule)),
+        "rmse_ci95": [_clean(low), _clean(high)],
+        "nll": _clean(metrics.at_horizons(nll_step, steps, rule)),
+        "min_ade_m": _clean([s.min_ade.mean() if n else np.nan])[0],
+        "min_fde_m": _clean([s.min_fde.mean() if n else np.nan])[0],
+        "sums": {"sq_err": _clean(sq_sum), "nll": _clean(nll_sum), "count": [int(c) for c in count]},
+    }
+    for name, hit in (("lat_accuracy", s.lat_hit), ("lon_accuracy", s.lon_hit)):
+        if n and np.isfinite(hit).all():
+            out[name] = round(float(hit.mean()), 6)
+    return out
+
+
+def summarise(s: SampleScores, protocol: Protocol, n_boot: int = 200, seed: int = 0) -> dict:
+    """{'overall' | 'keep' | 'merge' | 'left' | 'right': summary}; the four subsets partition overall."""
+    out = {"overall": summarise_group(s, protocol, n_boot, seed)}
+    for code, name in enumerate(SUBSETS):
+        keep = s.subset == code
+        part = SampleScores(*(getattr(s, f.name)[keep] for f in fields(SampleScores)))
+        out[name] = summarise_group(part, protocol, n_boot, seed)
+    return out

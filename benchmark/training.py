@@ -1,0 +1,532 @@
+"""The shared torch trainer: every neural model is a `TorchPredictor` subclass.
+
+A subclass supplies a network (`build_network`), its published and quick hyper-parameters
+(`hyperparameters`) and, if it needs one, its own `loss`. The trainer provides the rest, the same
+for every model so that their numbers are comparable:
+
+- MSE pre-training for `pretrain_epochs`, then NLL (+ cross-entropy on maneuver heads) up to
+  `epochs`; Adam; gradient-norm clipping; optional cosine-warm-restarts scheduler;
+- validation after every epoch; the returned network is the best validation epoch of the LAST
+  phase (MSE and NLL values are not comparable, so the selection restarts when the phase changes);
+- a checkpoint after every epoch under `context.workdir`, from which an interrupted run resumes
+  and ends bit-identical to an uninterrupted one (epoch shuffles are derived from (seed, epoch),
+  and the torch RNG state is checkpointed);
+- `train_fraction` (a seeded random subset of the training samples), tqdm progress, device.
+
+Positions are metres in the Batch frame; NLL values are nats with densities in m^-2.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from itertools import islice
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+from tqdm.auto import tqdm
+
+from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet
+from benchmark.errors import BenchError
+
+PHASES = ("mse", "nll")
+SCHEDULERS = (None, "cosine-warm-restarts")
+
+# Trainer hyper-parameters, their defaults and types; each can be overridden through
+# context.options (e.g. `--set cslstm.epochs=2`).
+TRAINER_DEFAULTS: dict = {
+    "lr": 1e-3,
+    "batch_size": 128,
+    "pretrain_epochs": 0,
+    "epochs": 1,
+    "grad_clip": 10.0,
+    "scheduler": None,
+    "scheduler_t0": 1,          # cosine warm restarts: epochs of the first cycle
+    "scheduler_t_mult": 1,      # cycle length multiplier
+    "max_train_batches": None,  # None = every batch of the epoch
+    "max_val_batches": None,
+}
+_INT_OR_NONE = ("max_train_batches", "max_val_batches")
+
+
+@dataclass
+class NetOutput:
+    """What a network's forward returns (all torch tensors, on the network's device).
+
+    mu         (B, K, T, 2) metres
+    sigma      (B, K, T, 2) standard deviations > 0, metres
+    rho        (B, K, T)    correlation in (-1, 1)
+    log_probs  (B, K)       log mode probabilities (log_softmax over K)
+    lat_logits (B, L)       optional lateral maneuver logits
+    lon_logits (B, M)       optional longitudinal maneuver logits
+    mode_maneuvers (K, 2)   optional int64 (lat, lon) class of each mode, 0-based
+    extras     dict         optional per-sample tensors with a leading B axis, e.g. attention (B, G)
+    """
+
+    mu: Tensor
+    sigma: Tensor
+    rho: Tensor
+    log_probs: Tensor
+    lat_logits: Tensor | None = None
+    lon_logits: Tensor | None = None
+    mode_maneuvers: Tensor | None = None
+    extras: dict = field(default_factory=dict)
+
+
+def batch_to_tensors(batch: Batch, device) -> dict[str, Tensor]:
+    """Torch tensors of a Batch on `device`.
+
+    hist (B, H, 2), fut (B, T, 2), nbrs (B, G, H, 2) float32; fut_mask (B, T), nbr_mask (B, G)
+    bool; lat, lon (B,) int64.
+    """
+    def put(array, dtype):
+        return torch.as_tensor(np.asarray(array), dtype=dtype).to(device)
+
+    return {
+        "hist": put(batch.hist, torch.float32), "fut": put(batch.fut, torch.float32),
+        "fut_mask": put(batch.fut_mask, torch.bool), "nbrs": put(batch.nbrs, torch.float32),
+        "nbr_mask": put(batch.nbr_mask, torch.bool),
+        "lat": put(batch.lat, torch.int64), "lon": put(batch.lon, torch.int64),
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# Losses (usable by subclasses that override `loss`)
+
+
+def bivariate_log_density(mu: Tensor, sigma: Tensor, rho: Tensor, target: Tensor) -> Tensor:
+    """log N(target | mu, sigma, rho) in nats, density in m^-2.
+
+    mu, sigma, target (..., 2); rho (...); returns (...).
+    """
+    d = (target - mu) / sigma                       # standardised offsets
+    one_m_r2 = 1.0 - rho ** 2
+    quad = (d[..., 0] ** 2 + d[..., 1] ** 2 - 2.0 * rho * d[..., 0] * d[..., 1]) / one_m_r2
+    return (-math.log(2 * math.pi) - torch.log(sigma[..., 0]) - torch.log(sigma[..., 1])
+            - 0.5 * torch.log(one_m_r2) - 0.5 * quad)
+
+
+def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    """Mean of `values` (B, T) over the True entries of `mask` (B, T); 0 when all are masked."""
+    mask = mask.to(values.dtype)
+    return (values * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def true_mode_index(out: NetOutput, inputs: dict) -> Tensor | None:
+    """(B,) index of the mode whose (lat, lon) equals the true maneuver; None without maneuvers."""
+    if out.mode_maneuvers is None:
+        return None
+    mm = out.mode_maneuvers.to(inputs["lat"].device)
+    match = (mm[None, :, 0] == inputs["lat"][:, None]) & (mm[None, :, 1] == inputs["lon"][:, None])
+    if not bool(match.any(1).all()):
+        bad = inputs["lat"][~match.any(1)][0].item(), inputs["lon"][~match.any(1)][0].item()
+        raise BenchError(f"maneuver label (lat, lon) = {bad} has no mode; modes are "
+                         f"{mm.tolist()} (do the protocol's class counts match the model's?)")
+    return match.to(torch.int64).argmax(1)
+
+
+def masked_mse(out: NetOutput, inputs: dict) -> Tensor:
+    """Mean squared Euclidean error (m^2) over unmasked future steps.
+
+    The scored mode is the true-maneuver mode when modes carry maneuvers, the only mode when
+    K = 1, and otherwise the closest mode per sample (winner takes all).
+    """
+    sq = ((out.mu - inputs["fut"][:, None]) ** 2).sum(-1)                 # (B, K, T)
+    mode = true_mode_index(out, inputs)
+    if mode is not None:
+        sq = sq[torch.arange(len(sq), device=sq.device), mode]
+    elif sq.shape[1] == 1:
+        sq = sq[:, 0]
+    else:
+        mask = inputs["fut_mask"][:, None].to(sq.dtype)
+        per_mode = (sq * mask).sum(-1) / mask.sum(-1).clamp(min=1.0)       # (B, K)
+        sq = sq[torch.arange(len(sq), device=sq.device), per_mode.argmin(1)]
+    return masked_mean(sq, inputs["fut_mask"])
+
+
+def masked_nll(out: NetOutput, inputs: dict) -> Tensor:
+    """Mean negative log-likelihood per unmasked future step (nats, m^-2 densities).
+
+    With maneuver modes, the true-maneuver mode's Gaussian (as the CS-LSTM reference trains);
+    otherwise the full mixture -logsumexp_k(log p_k + log N_k).
+    """
+    log_n = bivariate_log_density(out.mu, out.sigma, out.rho, inputs["fut"][:, None])   # (B, K, T)
+    mode = true_mode_index(out, inputs)
+    if mode is not None:
+        log_p = log_n[torch.arange(len(log_n), device=log_n.device), mode]
+    else:
+        log_p = torch.logsumexp(out.log_probs[:, :, None] + log_n, dim=1)
+    return masked_mean(-log_p, inputs["fut_mask"])
+
+
+def maneuver_cross_entropy(out: NetOutput, inputs: dict) -> Tensor:
+    """Sum of the lateral and longitudinal cross-entropies (nats) for the heads that exist."""
+    total = out.mu.new_zeros(())
+    if out.lat_logits is not None:
+        total = total + F.cross_entropy(out.lat_logits, inputs["lat"])
+    if out.lon_logits is not None:
+        total = total + F.cross_entropy(out.lon_logits, inputs["lon"])
+    return total
+
+
+# ----------------------------------------------------------------------------------------------
+# Sample subsets
+
+
+class _Subset(SampleSet):
+    """The samples of `base` at `positions` (train_fraction runs)."""
+
+    def __init__(self, base: SampleSet, positions: np.ndarray):
+        self.base, self.positions = base, np.asarray(positions, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    def gather(self, indices: np.ndarray) -> Batch:
+        return self.base.gather(self.positions[np.asarray(indices, dtype=np.int64)])
+
+
+def training_subset(train: SampleSet, fraction: float, seed: int) -> SampleSet:
+    """A seeded random `fraction` of `train` (the whole set when fraction == 1)."""
+    if not 0.0 < fraction <= 1.0:
+        raise BenchError(f"--train-fraction must lie in (0, 1], got {fraction}")
+    if fraction == 1.0:
+        return train
+    count = max(1, round(fraction * len(train)))
+    positions = np.sort(np.random.default_rng([seed, 7]).permutation(len(train))[:count])
+    return _Subset(train, positions)
+
+
+# ----------------------------------------------------------------------------------------------
+# The trainer
+
+
+class TorchPredictor(Predictor):
+    """A Predictor backed by a torch network trained by the shared trainer.
+
+    Subclasses implement `build_network` and `hyperparameters`; they may override `loss`.
+    `option_defaults` (class attribute) lists the model's own options with their defaults; when
+    it is a dict, unknown keys in context.options are rejected. Read them with `self.option(key)`.
+    """
+
+    option_defaults: ClassVar[dict | None] = None
+
+    def __init__(self, context: FitContext):
+        super().__init__(context)
+        self.network: nn.Module | None = None
+        self.best_epoch: int | None = None
+        self.history: list[dict] = []          # one dict per finished epoch
+        self.resumed_from_epoch: int = 0       # epochs already done when fit found a checkpoint
+        self._check_options()
+
+    # -- subclass hooks ----------------------------------------------------------------------
+
+    def build_network(self) -> nn.Module:
+        """A fresh network; forward(inputs: dict from batch_to_tensors) -> NetOutput."""
+        raise NotImplementedError
+
+    def hyperparameters(self) -> dict:
+        """Trainer settings for self.context.profile (keys of TRAINER_DEFAULTS)."""
+        raise NotImplementedError
+
+    def loss(self, out: NetOutput, inputs: dict, phase: str) -> Tensor:
+        """Scalar training loss. 'mse': masked MSE; 'nll': masked NLL + maneuver cross-entropy."""
+        if phase == "mse":
+            return masked_mse(out, inputs)
+        if phase == "nll":
+            return masked_nll(out, inputs) + maneuver_cross_entropy(out, inputs)
+        raise ValueError(f"unknown training phase {phase!r}; expected one of {PHASES}")
+
+    # -- options and settings -----------------------------------------------------------------
+
+    def _check_options(self) -> None:
+        if self.option_defaults is None:
+            return
+        unknown = set(self.context.options) - set(TRAINER_DEFAULTS) - set(self.option_defaults)
+        if unknown:
+            valid = sorted(set(TRAINER_DEFAULTS) | set(self.option_defaults))
+            raise BenchError(f"model '{self.name}': unknown option(s) {', '.join(sorted(unknown))}; "
+                             f"valid options: {', '.join(valid)}")
+
+    def option(self, key: str):
+        """The model option `key` from context.options, parsed to its default's type."""
+        default = (self.option_defaults or {})[key]
+        return _parse_option(key, self.context.options.get(key, default), default)
+
+    def settings(self) -> dict:
+        """TRAINER_DEFAULTS, then the profile's hyperparameters(), then context.options."""
+        if self.context.profile not in ("quick", "paper"):
+            raise BenchError(f"unknown profile '{self.context.profile}'; valid profiles: paper, quick")
+        merged = {**TRAINER_DEFAULTS, **self.hyperparameters()}
+        for key, default in TRAINER_DEFAULTS.items():
+            if key in self.context.options:
+                merged[key] = _parse_option(key, self.context.options[key], default)
+        _check_settings(merged)
+        return merged
+
+    @property
+    def device(self) -> torch.device:
+        return torch.device(self.context.device)
+
+    # -- fit ----------------------------------------------------------------------------------
+
+    def fit(self, train: SampleSet, val: SampleSet) -> TorchPredictor:
+        """Train (or resume training) and keep the best validation epoch of the last phase."""
+        hp = self.settings()
+        if len(val) == 0:
+            raise BenchError(f"model '{self.name}': the validation set is empty (needed to pick "
+                             f"the best epoch)")
+        train = training_subset(train, self.context.train_fraction, self.context.seed)
+        if len(train) == 0:
+            raise BenchError(f"model '{self.name}': the training set is empty")
+        torch.manual_seed(self.context.seed)
+        self.network = self.build_network().to(self.device)
+        optimizer = torch.optim.Adam(self.network.parameters(), lr=hp["lr"])
+        scheduler = _make_scheduler(optimizer, hp)
+        run = _RunState(best_loss=math.inf, best_phase=None, best_network=None)
+        path, fingerprint = self._checkpoint_path(), self._fingerprint(hp, train, val)
+        start = self._resume(path, fingerprint, optimizer, scheduler, run)
+        for epoch in range(start, hp["epochs"]):
+            self._run_epoch(epoch, hp, train, val, optimizer, scheduler, run)
+            if path is not None:
+                self._write_checkpoint(path, fingerprint, epoch + 1, optimizer, scheduler, run)
+        self.network.load_state_dict(run.best_network)
+        self.best_epoch = run.best_epoch
+        return self
+
+    def _run_epoch(self, epoch, hp, train, val, optimizer, scheduler, run) -> None:
+        phase = "mse" if epoch < hp["pretrain_epochs"] else "nll"
+        started = time.perf_counter()
+        train_loss = self._train_epoch(epoch, phase, hp, train, optimizer, scheduler)
+        val_loss = self.evaluate_loss(val, phase, hp["batch_size"], hp["max_val_batches"])
+        if phase != run.best_phase or val_loss < run.best_loss:
+            run.best_loss, run.best_phase, run.best_epoch = val_loss, phase, epoch + 1
+            run.best_network = _cpu_copy(self.network.state_dict())
+        self.history.append({
+            "epoch": epoch + 1, "phase": phase, "train_loss": train_loss, "val_loss": val_loss,
+            "lr": optimizer.param_groups[0]["lr"], "seconds": time.perf_counter() - started})
+
+    def _train_epoch(self, epoch, phase, hp, train, optimizer, scheduler) -> float:
+        """One pass over (at most max_train_batches of) the shuffled training set; mean loss."""
+        self.network.train()
+        rng = np.random.default_rng([self.context.seed, epoch])
+        n_batches = _batch_count(len(train), hp["batch_size"], hp["max_train_batches"])
+        batches = train.batches(hp["batch_size"], shuffle=True, rng=rng)
+        bar = tqdm(total=n_batches, desc=f"{self.name} epoch {epoch + 1}/{hp['epochs']} {phase}",
+                   disable=not self.context.progress, leave=False, unit="batch")
+        total, count = 0.0, 0
+        for i, batch in enumerate(islice(batches, n_batches)):
+            loss = self.train_step(batch_to_tensors(batch, self.device), optimizer, phase, hp["grad_clip"])
+            if scheduler is not None:
+                scheduler.step(epoch + (i + 1) / n_batches)
+            total, count = total + loss * len(batch), count + len(batch)
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.4g}")
+        bar.close()
+        return total / count
+
+    def train_step(self, inputs: dict, optimizer, phase: str, grad_clip: float | None) -> float:
+        """One optimisation step on one batch of tensors; returns the batch loss."""
+        optimizer.zero_grad(set_to_none=True)
+        loss = self.loss(self.network(inputs), inputs, phase)
+        if not torch.isfinite(loss):
+            raise BenchError(f"model '{self.name}': the {phase} loss became {loss.item()} "
+                             f"(diverged; try a lower lr)")
+        loss.backward()
+        if grad_clip:
+            nn.utils.clip_grad_norm_(self.network.parameters(), grad_clip)
+        optimizer.step()
+        return float(loss.detach())
+
+    @torch.no_grad()
+    def evaluate_loss(self, data: SampleSet, phase: str, batch_size: int,
+                      max_batches: int | None = None) -> float:
+        """Sample-weighted mean of `loss` over `data`.
+
+        With `max_batches`, over a fixed seeded random subset of that many batches (the same in
+        every epoch; a random subset because sample sets are ordered by recording and vehicle).
+        """
+        self.network.eval()
+        n_batches = _batch_count(len(data), batch_size, max_batches)
+        capped = n_batches * batch_size < len(data)
+        rng = np.random.default_rng([self.context.seed, 1_000_003])
+        total, count = 0.0, 0
+        for batch in islice(data.batches(batch_size, shuffle=capped, rng=rng), n_batches):
+            inputs = batch_to_tensors(batch, self.device)
+            total += float(self.loss(self.network(inputs), inputs, phase)) * len(batch)
+            count += len(batch)
+        return total / count
+
+    # -- checkpoints --------------------------------------------------------------------------
+
+    def _checkpoint_path(self) -> Path | None:
+        if self.context.workdir is None:
+            return None
+        return Path(self.context.workdir) / f"{self.name}-train-checkpoint.pt"
+
+    def _fingerprint(self, hp: dict, train: SampleSet, val: SampleSet) -> str:
+        """A digest of everything that must match for a checkpoint to be resumed."""
+        config = {"model": self.name, "hp": hp, "options": self.context.options,
+                  "seed": self.context.seed, "fraction": self.context.train_fraction,
+                  "n_train": len(train), "n_val": len(val), "protocol": repr(self.context.protocol)}
+        return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
+
+    def _write_checkpoint(self, path, fingerprint, epochs_done, optimizer, scheduler, run) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        blob = {
+            "fingerprint": fingerprint, "epochs_done": epochs_done,
+            "network": _cpu_copy(self.network.state_dict()), "optimizer": optimizer.state_dict(),
+            "scheduler": None if scheduler is None else scheduler.state_dict(),
+            "best_loss": run.best_loss, "best_phase": run.best_phase, "best_epoch": run.best_epoch,
+            "best_network": run.best_network, "history": self.history,
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        }
+        tmp = path.with_suffix(".tmp")
+        torch.save(blob, tmp)
+        tmp.replace(path)  # atomic: a kill leaves the previous checkpoint or the new one
+
+    def _resume(self, path, fingerprint, optimizer, scheduler, run) -> int:
+        """Restore a checkpoint if one exists; returns the number of epochs already done."""
+        self.history, self.resumed_from_epoch = [], 0
+        if path is None or not path.exists():
+            return 0
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        if blob.get("fingerprint") != fingerprint:
+            raise BenchError(f"{path}: this checkpoint belongs to a different run configuration "
+                             f"(model, hyper-parameters, data, seed); delete it or use another workdir")
+        self.network.load_state_dict(blob["network"])
+        optimizer.load_state_dict(blob["optimizer"])
+        if scheduler is not None:
+            scheduler.load_state_dict(blob["scheduler"])
+        run.best_loss, run.best_phase = blob["best_loss"], blob["best_phase"]
+        run.best_epoch, run.best_network = blob["best_epoch"], blob["best_network"]
+        self.history = list(blob["history"])
+        torch.set_rng_state(blob["torch_rng"])
+        if blob["cuda_rng"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(blob["cuda_rng"])
+        self.resumed_from_epoch = blob["epochs_done"]
+        return blob["epochs_done"]
+
+    # -- predict and state --------------------------------------------------------------------
+
+    @torch.no_grad()
+    def predict(self, batch: Batch) -> Prediction:
+        """The network's mixture for `batch`, as a validated numpy Prediction (float64)."""
+        if self.network is None:
+            raise BenchError(f"model '{self.name}' has no trained network: fit or load it first")
+        self.network.eval()
+        out = self.network(batch_to_tensors(batch, self.device))
+        return net_output_to_prediction(out).validate(n=len(batch), steps=batch.fut.shape[1])
+
+    def get_state(self) -> dict:
+        if self.network is None:
+            raise BenchError(f"model '{self.name}' has no trained network to save")
+        return {"network": _cpu_copy(self.network.state_dict()), "best_epoch": self.best_epoch,
+                "history": self.history}
+
+    def set_state(self, state: dict) -> None:
+        self.network = self.build_network().to(self.device)
+        self.network.load_state_dict(state["network"])
+        self.best_epoch, self.history = state["best_epoch"], list(state["history"])
+
+
+@dataclass
+class _RunState:
+    """Best-epoch bookkeeping of one fit (checkpointed)."""
+
+    best_loss: float
+    best_phase: str | None
+    best_network: dict | None
+    best_epoch: int | None = None
+
+
+def net_output_to_prediction(out: NetOutput) -> Prediction:
+    """Numpy float64 Prediction from a NetOutput (probabilities from the log-probabilities/logits)."""
+    def np64(t):
+        return t.detach().cpu().to(torch.float64).numpy()
+
+    def softmax(logits):
+        return None if logits is None else np64(torch.softmax(logits.to(torch.float64), -1))
+
+    probs = torch.softmax(out.log_probs.to(torch.float64), -1)    # exact renormalisation
+    return Prediction(
+        mu=np64(out.mu), sigma=np64(out.sigma), rho=np64(out.rho), probs=np64(probs),
+        lat_probs=softmax(out.lat_logits), lon_probs=softmax(out.lon_logits),
+        mode_maneuvers=None if out.mode_maneuvers is None else out.mode_maneuvers.cpu().numpy(),
+        extras={k: v.detach().cpu().numpy() for k, v in out.extras.items()})
+
+
+def _cpu_copy(state_dict: dict) -> dict:
+    return {k: v.detach().to("cpu", copy=True) for k, v in state_dict.items()}
+
+
+def _batch_count(n_samples: int, batch_size: int, cap: int | None) -> int:
+    full = math.ceil(n_samples / batch_size)
+    return full if cap is None else min(full, cap)
+
+
+def _make_scheduler(optimizer, hp: dict):
+    if hp["scheduler"] is None:
+        return None
+    return torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
+        optimizer, T_0=hp["scheduler_t0"], T_mult=hp["scheduler_t_mult"])
+
+
+def _parse_option(key: str, value, default):
+    """`value` (maybe CLI text) as the type of `default`; 'none' gives None for optional keys."""
+    if not isinstance(value, str):
+        return value
+    text = value.strip()
+    try:
+        if text.lower() == "none" and (default is None or key in _INT_OR_NONE or key == "scheduler"):
+            return None
+        if key in _INT_OR_NONE:
+            return int(text)
+        if isinstance(default, bool):
+            if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError("expected true or false")
+            return text.lower() in ("true", "1", "yes")
+        if isinstance(default, int):
+            return int(text)
+        if isinstance(default, float):
+            return float(text)
+    except ValueError as exc:
+        raise BenchError(f"option {key}={value!r}: {exc}") from None
+    return text
+
+
+def _check_settings(hp: dict) -> None:
+    if hp["scheduler"] not in SCHEDULERS:
+        raise BenchError(f"unknown scheduler '{hp['scheduler']}'; valid: none, cosine-warm-restarts")
+    if not (isinstance(hp["epochs"], int) and hp["epochs"] >= 1):
+        raise BenchError(f"epochs must be an integer >= 1, got {hp['epochs']}")
+    if not 0 <= hp["pretrain_epochs"] <= hp["epochs"]:
+        raise BenchError(f"pretrain_epochs must lie in 0..epochs, got {hp['pretrain_epochs']}")
+    if hp["batch_size"] < 1 or hp["lr"] <= 0:
+        raise BenchError(f"batch_size must be >= 1 and lr > 0, got {hp['batch_size']}, {hp['lr']}")
+    for key in _INT_OR_NONE:
+        if hp[key] is not None and hp[key] < 1:
+            raise BenchError(f"{key} must be None or >= 1, got {hp[key]}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Output head shared by the Gaussian decoders
+
+RHO_LIMIT = 1.0 - 1e-4   # keeps |rho| < 1 after float32 rounding of tanh near saturation
+
+
+def gaussian_head(raw: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(mu, sigma, rho) from raw decoder outputs (..., 5) = (muX, muY, sX, sY, r).
+
+    As in CS-LSTM, exp(sX), exp(sY) are INVERSE standard deviations, so sigma = exp(-s);
+    rho = RHO_LIMIT * tanh(r). Returns mu (..., 2) metres, sigma (..., 2) metres, rho (...).
+    """
+    return raw[..., :2], torch.exp(-raw[..., 2:4]), RHO_LIMIT * torch.tanh(raw[..., 4])

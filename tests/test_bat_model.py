@@ -1,0 +1,347 @@
+"""BAT and its ablations: module structure, polar frame, attention, loss, training behaviour.
+
+Networks are tiny (layer sizes through model options) so the whole file runs in well under a
+minute on one core. Expected values are worked out independently: math/numpy for the polar frame,
+scipy for the bivariate Gaussian, hand arithmetic for the mixture weights.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import multivariate_normal
+
+from bat import graph
+from bat.model import BATNetwork, to_polar
+from bat.predictor import BAT, VARIANTS, BATCartesian, BATNoBehavior, BATNoInteraction, BATNoPriority
+from benchmark.contracts import ArraySampleSet, FitContext
+from benchmark.errors import BenchError
+from benchmark.protocol import Protocol
+from benchmark.testing import synthetic_batch
+from benchmark.training import NetOutput, batch_to_tensors
+
+TINY = {"position_embedding": 8, "behaviour_embedding": 4, "behaviour_hidden": 6, "interaction_hidden": 10,
+        "position_hidden": 12, "priority_hidden": 14, "fusion_size": 16, "decoder_hidden": 16}
+EGO_CELL = 19   # the grid cell around the ego itself (same lane, |dy| < 7.5 ft)
+DEO2018 = Protocol()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One torch thread: the suite shares two cores, and thread contention only slows it down."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def make_batch(n, protocol=DEO2018, seed=0):
+    """synthetic_batch with the ego's own cell emptied.
+
+    synthetic_batch puts a cell-19 neighbour exactly on the ego at t (zero offset): a zero-length
+    graph edge, which bat.graph rejects. Real grids only hold other, distinct vehicles there.
+    """
+    batch = synthetic_batch(n, protocol, seed)
+    batch.nbr_mask[:, EGO_CELL] = False
+    batch.nbrs[:, EGO_CELL] = 0.0
+    return batch
+
+
+def make_model(cls=BAT, protocol=DEO2018, **options):
+    context = FitContext(protocol, progress=False, options={**TINY, **options})
+    model = cls(context)
+    model.network = model.build_network()
+    return model
+
+
+def lstm_sizes(network):
+    """Sorted hidden sizes of every LSTM in the network."""
+    return sorted(m.hidden_size for m in network.modules() if isinstance(m, torch.nn.LSTM))
+
+
+# -- polar frame ----------------------------------------------------------------------------
+
+
+def test_polar_transform_matches_closed_form():
+    points = [(1.0, 0.0), (0.0, 2.0), (0.0, -3.0), (-1.0, 0.0), (3.0, 4.0), (-2.0, -2.0), (0.0, 0.0)]
+    expected = [(1.0, 0.0), (2.0, math.pi / 2), (3.0, -math.pi / 2), (1.0, math.pi),
+                (5.0, math.atan(4 / 3)), (2 * math.sqrt(2), -3 * math.pi / 4), (0.0, 0.0)]
+    got = to_polar(torch.tensor(points, dtype=torch.float64)).numpy()
+    np.testing.assert_allclose(got, np.array(expected), atol=1e-12)
+
+
+@pytest.mark.parametrize("cls, polar", [(BAT, True), (BATCartesian, False)])
+def test_position_encodings_read_polar_or_cartesian(cls, polar):
+    """Every position-encoding layer sees (rho / unit, theta) for BAT and (x, y) / unit for ablation A."""
+    model = make_model(cls)
+    batch = make_batch(8)
+    seen = {}
+
+    def record(name):
+        return lambda module, args: seen.__setitem__(name, args[0].detach().numpy())
+
+    net = model.network
+    net.position.encode_position.embed.register_forward_pre_hook(record("position"))
+    net.interaction.encode_position.embed.register_forward_pre_hook(record("interaction"))
+    net(batch_to_tensors(batch, "cpu"))
+    unit = net.cfg.length_unit_m
+
+    def expected(xy):
+        if polar:
+            return np.stack([np.hypot(xy[..., 0], xy[..., 1]) / unit, np.arctan2(xy[..., 1], xy[..., 0])], -1)
+        return xy / unit
+
+    np.testing.assert_allclose(seen["position"], expected(batch.hist), rtol=1e-5, atol=1e-6)
+    vehicles = np.concatenate([batch.hist[:, None], batch.nbrs], 1)
+    present = np.concatenate([np.ones((8, 1), bool), batch.nbr_mask], 1)
+    np.testing.assert_allclose(seen["interaction"], expected(vehicles[present]), rtol=1e-5, atol=1e-6)
+
+
+# -- module structure of the ablations -----------------------------------------------------
+
+
+def test_full_model_has_every_module_with_the_paper_sizes():
+    net = BAT(FitContext(Protocol(), options={})).build_network()
+    assert all(getattr(net, m) is not None for m in ("graph_features", "behaviour", "interaction",
+                                                     "priority", "position", "decoder"))
+    # behaviour 32, interaction 64, position 64, decoder 128
+    assert lstm_sizes(net) == [32, 64, 64, 128]
+    assert net.cfg.coordinates == "polar"
+
+
+@pytest.mark.parametrize("cls, removed, kept", [
+    (BATNoBehavior, {"graph_features", "behaviour"}, {"interaction", "priority", "position"}),
+    (BATNoInteraction, {"interaction", "priority"}, {"graph_features", "behaviour", "position"}),
+    (BATNoPriority, {"priority"}, {"graph_features", "behaviour", "interaction", "position"}),
+    (BATCartesian, set(), {"graph_features", "behaviour", "interaction", "priority", "position"}),
+])
+def test_each_ablation_removes_exactly_its_module(cls, removed, kept):
+    net = make_model(cls).network
+    full = make_model(BAT).network
+    assert all(getattr(net, m) is None for m in removed)
+    assert all(getattr(net, m) is not None for m in kept)
+    # no parameter of a removed module survives under any name, and nothing new appears
+    full_names = {n.split(".")[0] for n, _ in full.named_parameters()}
+    names = {n.split(".")[0] for n, _ in net.named_parameters()}
+    assert names == full_names - removed
+    hidden = {"behaviour": TINY["behaviour_hidden"], "interaction": TINY["interaction_hidden"]}
+    expected_lstms = sorted(lstm_sizes(full))
+    for module in removed & set(hidden):
+        expected_lstms.remove(hidden[module])
+    assert lstm_sizes(net) == expected_lstms
+    # the fusion layer reads exactly the vectors of the modules that remain
+    pooled = TINY["priority_hidden"] if net.priority is not None else TINY["interaction_hidden"]
+    width = (TINY["position_hidden"] + (TINY["behaviour_hidden"] if net.behaviour is not None else 0)
+             + (pooled if net.interaction is not None else 0))
+    assert net.fusion[0].in_features == width
+
+
+def test_cartesian_ablation_differs_only_in_the_coordinate_frame():
+    polar, cartesian = make_model(BAT).network, make_model(BATCartesian).network
+    assert [(n, p.shape) for n, p in polar.named_parameters()] == \
+           [(n, p.shape) for n, p in cartesian.named_parameters()]
+    frames = {m.coordinates for m in cartesian.modules() if hasattr(m, "coordinates")}
+    assert frames == {"cartesian"}
+
+
+def test_no_behaviour_ablation_never_builds_the_graph(monkeypatch):
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the graph was built")
+
+    monkeypatch.setattr(graph, "behaviour_features", forbidden)
+    make_model(BATNoBehavior).network(batch_to_tensors(make_batch(4), "cpu"))
+    with pytest.raises(AssertionError, match="graph was built"):
+        make_model(BAT).network(batch_to_tensors(make_batch(4), "cpu"))
+
+
+def test_no_interaction_ablation_ignores_neighbour_histories_beyond_the_graph():
+    """With r = 0 the graph has no edges, so C's output cannot depend on where neighbours are."""
+    batch = make_batch(6)
+    moved = make_batch(6)
+    moved.nbrs = batch.nbrs + np.float32(1.5) * batch.nbr_mask[:, :, None, None]
+    for cls, should_change in [(BATNoInteraction, False), (BAT, True)]:
+        net = make_model(cls, radius_ft=0).network.eval()
+        with torch.no_grad():
+            a = net(batch_to_tensors(batch, "cpu")).mu
+            b = net(batch_to_tensors(moved, "cpu")).mu
+        assert (not torch.equal(a, b)) == should_change, cls.name
+
+
+def test_variant_names_are_the_registered_ones():
+    assert [c.name for c in VARIANTS] == ["bat", "bat-cartesian", "bat-nobehavior", "bat-nointeraction",
+                                          "bat-nopriority"]
+
+
+# -- attention, maneuvers and the mixture -------------------------------------------------
+
+
+def test_attention_sums_to_one_over_present_neighbours():
+    batch = make_batch(12, seed=2)
+    batch.nbr_mask[0] = False           # a sample without any neighbour
+    batch.nbrs[0] = 0.0
+    model = make_model(BAT)
+    attention = model.predict(batch).extras["attention"]
+    assert attention.shape == (12, 39)
+    np.testing.assert_array_equal(attention[~batch.nbr_mask], 0.0)
+    assert np.all(attention[batch.nbr_mask] > 0)
+    np.testing.assert_allclose(attention[1:].sum(1), 1.0, atol=1e-6)
+    np.testing.assert_array_equal(attention[0], 0.0)
+
+
+def test_samples_without_neighbours_keep_gradients_finite():
+    batch = make_batch(8, seed=4)
+    batch.nbr_mask[:3] = False
+    batch.nbrs[:3] = 0.0
+    model = make_model(BAT)
+    inputs = batch_to_tensors(batch, "cpu")
+    model.loss(model.network(inputs), inputs, "nll").backward()
+    grads = [p.grad for p in model.network.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+
+
+@pytest.mark.parametrize("cls", [BATNoPriority, BATNoInteraction])
+def test_models_without_priority_return_no_attention(cls):
+    assert "attention" not in make_model(cls).predict(make_batch(3)).extras
+
+
+@pytest.mark.parametrize("num_lon", [2, 3])
+def test_modes_follow_the_protocol_and_weights_are_predicted_maneuver_products(num_lon):
+    protocol = Protocol().replace(num_lon=num_lon, accel_ratio=1.25 if num_lon == 3 else 0.0)
+    pred = make_model(BAT, protocol).predict(make_batch(5, protocol))
+    K = 3 * num_lon
+    assert pred.mu.shape == (5, K, 25, 2) and pred.lat_probs.shape == (5, 3)
+    assert pred.lon_probs.shape == (5, num_lon)
+    expected_modes = [(lat, lon) for lat in range(3) for lon in range(num_lon)]
+    assert [tuple(m) for m in pred.mode_maneuvers] == expected_modes
+    for k, (lat, lon) in enumerate(expected_modes):
+        np.testing.assert_allclose(pred.probs[:, k], pred.lat_probs[:, lat] * pred.lon_probs[:, lon],
+                                   rtol=1e-5)
+
+
+def test_loss_is_nll_plus_mse_plus_cross_entropy_of_the_true_maneuver_mode():
+    """Hand-made 2-sample output scored against scipy's bivariate normal and hand arithmetic."""
+    model = make_model(BAT)
+    rng = np.random.default_rng(4)
+    B, K, T = 2, 6, 3
+    mu, target = rng.normal(size=(B, K, T, 2)), rng.normal(size=(B, T, 2))
+    sigma, rho = rng.uniform(0.5, 2.0, (B, K, T, 2)), rng.uniform(-0.8, 0.8, (B, K, T))
+    lat_logits, lon_logits = rng.normal(size=(B, 3)), rng.normal(size=(B, 2))
+    lat, lon, mask = np.array([2, 0]), np.array([1, 0]), np.array([[1, 1, 0], [1, 1, 1]], bool)
+    modes = np.array([(a, b) for a in range(3) for b in range(2)])
+    t = torch.as_tensor
+    out = NetOutput(t(mu), t(sigma), t(rho), t(np.zeros((B, K))), t(lat_logits), t(lon_logits), t(modes))
+    inputs = {"fut": t(target), "fut_mask": t(mask), "lat": t(lat), "lon": t(lon)}
+
+    nll, sq = [], []
+    for b in range(B):
+        k = lat[b] * 2 + lon[b]
+        for s in np.flatnonzero(mask[b]):
+            sx, sy = sigma[b, k, s]
+            cov = [[sx * sx, rho[b, k, s] * sx * sy], [rho[b, k, s] * sx * sy, sy * sy]]
+            nll.append(-multivariate_normal(mu[b, k, s], cov).logpdf(target[b, s]))
+            sq.append(((mu[b, k, s] - target[b, s]) ** 2).sum())
+
+    def ce(logits, labels):
+        return np.mean([np.log(np.exp(row).sum()) - row[c] for row, c in zip(logits, labels, strict=True)])
+
+    expected = np.mean(nll) + np.mean(sq) + ce(lat_logits, lat) + ce(lon_logits, lon)
+    assert float(model.loss(out, inputs, "nll")) == pytest.approx(expected, rel=1e-9)
+
+
+# -- options and hyper-parameters -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("text, metres", [("0", 0.0), ("25", 25 * 0.3048), ("50", 50 * 0.3048)])
+def test_radius_option_reaches_the_graph(monkeypatch, text, metres):
+    radii = []
+    real = graph.behaviour_features
+
+    def spy(pos, present, radius_m, dt):
+        radii.append((radius_m, dt))
+        return real(pos, present, radius_m, dt)
+
+    monkeypatch.setattr(graph, "behaviour_features", spy)
+    make_model(BAT, radius_ft=text).predict(make_batch(3))
+    assert radii == [(pytest.approx(metres, abs=1e-12), pytest.approx(0.2))]
+
+
+def test_zero_radius_gives_the_behaviour_module_only_zero_features():
+    net = make_model(BAT, radius_ft=0).network
+    batch = batch_to_tensors(make_batch(4), "cpu")
+    features = net.graph_features(batch["hist"], batch["nbrs"], batch["nbr_mask"])
+    assert features.shape == (4, 16, 9) and torch.count_nonzero(features) == 0
+
+
+def test_bad_options_are_rejected():
+    with pytest.raises(BenchError, match="radius_ft must be >= 0"):
+        make_model(BAT, radius_ft="-1")
+    with pytest.raises(BenchError, match="unknown option"):
+        BAT(FitContext(Protocol(), options={"radius": 25}))
+    with pytest.raises(BenchError, match="layer sizes must be >= 1"):
+        make_model(BAT, fusion_size=0)
+
+
+def test_paper_and_quick_hyperparameters():
+    paper = BAT(FitContext(Protocol(), profile="paper")).settings()
+    assert (paper["lr"], paper["batch_size"], paper["epochs"], paper["pretrain_epochs"]) == (1e-3, 256, 12, 0)
+    assert paper["scheduler"] == "cosine-warm-restarts" and paper["max_train_batches"] is None
+    quick = BAT(FitContext(Protocol(), profile="quick")).settings()
+    assert quick["max_train_batches"] is not None and quick["max_val_batches"] is not None
+
+
+# -- training behaviour ---------------------------------------------------------------------
+
+
+def true_mode_rmse(model, batch, num_lon=2):
+    """RMSE (m) of the true-maneuver mode's mean over every future step."""
+    mu = model.predict(batch).mu[np.arange(len(batch)), batch.lat * num_lon + batch.lon]
+    return float(np.sqrt(((mu - batch.fut) ** 2).sum(-1).mean()))
+
+
+def fit_options(epochs, lr):
+    return {"epochs": epochs, "lr": lr, "batch_size": 64, "scheduler": "none",
+            "max_train_batches": "none", "max_val_batches": "none"}
+
+
+def test_overfits_64_samples():
+    batch = make_batch(64, seed=3)
+    train = ArraySampleSet(batch)
+    val = ArraySampleSet(train.gather(np.arange(8)))      # the first 8 training samples
+    sizes = {"position_embedding": 16, "behaviour_embedding": 8, "behaviour_hidden": 16,
+             "interaction_hidden": 32, "position_hidden": 32, "priority_hidden": 32, "fusion_size": 64,
+             "decoder_hidden": 64}
+    untrained = BAT(FitContext(Protocol(), progress=False, options=sizes))
+    untrained.network = untrained.build_network()
+    model = BAT(FitContext(Protocol(), progress=False, options={**sizes, **fit_options(120, "3e-3")}))
+    model.fit(train, val)
+    before, after = true_mode_rmse(untrained, batch), true_mode_rmse(model, batch)
+    assert after < 0.1 * before and after < 6.0, (before, after)
+
+
+def test_training_is_deterministic_and_save_load_round_trips(tmp_path):
+    train, val = ArraySampleSet(make_batch(32, seed=5)), ArraySampleSet(make_batch(8, seed=6))
+    test = make_batch(10, seed=7)
+    options = {**TINY, **fit_options(2, "1e-3")}
+    first = BAT(FitContext(Protocol(), seed=3, progress=False, options=options)).fit(train, val)
+    second = BAT(FitContext(Protocol(), seed=3, progress=False, options=options)).fit(train, val)
+    a, b = first.predict(test), second.predict(test)
+    for name in ("mu", "sigma", "rho", "probs"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    np.testing.assert_array_equal(a.extras["attention"], b.extras["attention"])
+
+    path = tmp_path / "bat.pkl"
+    first.save(path)
+    loaded = BAT(FitContext(Protocol(), progress=False, options=TINY)).load(path)
+    c = loaded.predict(test)
+    for name in ("mu", "sigma", "rho", "probs", "lat_probs", "lon_probs"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(c, name))
+    assert loaded.best_epoch == first.best_epoch
+    with pytest.raises(ValueError, match="holds a 'bat' model"):
+        BATNoPriority(FitContext(Protocol(), options=TINY)).load(path)
+
+
+def test_network_is_a_bat_network():
+    assert isinstance(make_model(BAT).network, BATNetwork)

@@ -1,0 +1,262 @@
+"""Tests of the batched IMM Kalman filter baseline against filterpy and closed-form cases."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import IMMEstimator, KalmanFilter
+from scipy.linalg import block_diag
+from scipy.stats import multivariate_normal
+
+from baselines.immkf import (
+    IMMKF,
+    IMMParams,
+    build_system,
+    forecast_nll,
+    imm_filter,
+    imm_forecast,
+    immkf_perf_figures,
+    mixture_log_density,
+    moment_priors,
+)
+from benchmark.contracts import FitContext
+from benchmark.errors import BenchError
+from benchmark.protocol import Protocol
+from benchmark.testing import synthetic_batch, synthetic_split
+
+PROTOCOL = Protocol()
+DT = PROTOCOL.dt
+PARAMS = IMMParams(meas_std=(0.15, 0.3), cv_accel_std=(0.4, 1.2), ca_accel_step_std=(0.2, 0.5),
+                   stay_prob=(0.9, 0.8), vel_mean=(0.1, 20.0), vel_std=(1.5, 8.0),
+                   accel_std=(0.7, 2.5), pos_prior_std=10.0, init_probs=(0.6, 0.4))
+FAST_FIT = {"fit_samples": 150, "max_evals": 100}
+
+
+def sample_tracks(seed: int = 3) -> np.ndarray:
+    """(4, 16, 2) metres: cruise, lane change to the left, hard braking, noisy weave."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(16) * DT
+    cruise = np.stack([0.05 * t, 25.0 * t], 1)
+    lane_change = np.stack([-3.7 / (1 + np.exp(-(t - 1.5) * 3)), 22.0 * t], 1)
+    braking = np.stack([0.0 * t, 28.0 * t - 0.5 * 6.0 * t ** 2], 1)
+    weave = np.stack([0.8 * np.sin(2 * t), 12.0 * t + 0.3 * t ** 2], 1)
+    tracks = np.stack([cruise, lane_change, braking, weave]) + rng.normal(0, 0.1, (4, 16, 2))
+    return tracks - tracks[:, -1:, :]
+
+
+def reference_imm(params: IMMParams, z0: np.ndarray) -> IMMEstimator:
+    """filterpy IMM built from filterpy's own noise helpers, independent of build_system."""
+    f_cv = np.array([[1, DT, 0], [0, 1, 0], [0, 0, 0]], float)
+    f_ca = np.array([[1, DT, DT ** 2 / 2], [0, 1, DT], [0, 0, 1]], float)
+    q_cv = [block_diag(Q_discrete_white_noise(2, DT, s ** 2), 0.0) for s in params.cv_accel_std]
+    q_ca = [Q_discrete_white_noise(3, DT, s ** 2) for s in params.ca_accel_step_std]
+    x0 = np.array([z0[0], params.vel_mean[0], 0, z0[1], params.vel_mean[1], 0.0]).reshape(6, 1)
+    p0 = np.diag(np.square([params.pos_prior_std, params.vel_std[0], params.accel_std[0],
+                            params.pos_prior_std, params.vel_std[1], params.accel_std[1]]))
+    filters = []
+    for F, Q in ((f_cv, q_cv), (f_ca, q_ca)):
+        kf = KalmanFilter(dim_x=6, dim_z=2)
+        kf.F, kf.Q = block_diag(F, F), block_diag(*Q)
+        kf.H = np.array([[1.0, 0, 0, 0, 0, 0], [0, 0, 0, 1.0, 0, 0]])
+        kf.R = np.diag(np.square(params.meas_std))
+        kf.x, kf.P = x0.copy(), p0.copy()
+        filters.append(kf)
+    stay = np.asarray(params.stay_prob)
+    M = np.array([[stay[0], 1 - stay[0]], [1 - stay[1], stay[1]]])
+    return IMMEstimator(filters, np.asarray(params.init_probs), M)
+
+
+def model(seed: int = 0, **options) -> IMMKF:
+    return IMMKF(FitContext(PROTOCOL, seed=seed, options={**FAST_FIT, **options}))
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    """One fit on a small synthetic split (shared by several tests to keep the runtime low)."""
+    return model(seed=0).fit(synthetic_split(300, PROTOCOL, seed=1), synthetic_split(100, PROTOCOL, seed=2))
+
+
+def test_filter_matches_filterpy_imm_estimator():
+    tracks = sample_tracks()
+    ours = imm_filter(tracks, build_system(PARAMS, DT), record=True).trace
+    for i, track in enumerate(tracks):
+        imm = reference_imm(PARAMS, track[0])
+        for h, z in enumerate(track):
+            if h > 0:
+                imm.predict()
+            imm.update(z.reshape(2, 1))
+            np.testing.assert_allclose(ours["x_imm"][i, h], imm.x_post.ravel(), rtol=0, atol=1e-9)
+            np.testing.assert_allclose(ours["P_imm"][i, h], imm.P_post, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(ours["mu_steps"][i, h], imm.mu, rtol=0, atol=1e-9)
+            for k, kf in enumerate(imm.filters):
+                np.testing.assert_allclose(ours["x_steps"][i, h, k], kf.x.ravel(), rtol=0, atol=1e-9)
+                np.testing.assert_allclose(ours["P_steps"][i, h, k], kf.P, rtol=0, atol=1e-9)
+    # the manoeuvring tracks must actually move the mode probabilities away from the prior
+    assert np.ptp(ours["mu_steps"][:, :, 0]) > 0.2
+
+
+def test_mixing_forecast_matches_filterpy_with_propagated_mode_probabilities():
+    tracks = sample_tracks()[:2]
+    system = build_system(PARAMS, DT)
+    mean, cov, step_probs = imm_forecast(imm_filter(tracks, system), system, steps=6, mixing=True)
+    for i, track in enumerate(tracks):
+        imm = filtered_reference(track)
+        for s in range(6):
+            imm.predict()
+            # filterpy keeps stale mixing weights without update(): propagate them by hand
+            imm.mu = imm.mu @ imm.M
+            imm._compute_mixing_probabilities()
+            for k, kf in enumerate(imm.filters):
+                np.testing.assert_allclose(mean[i, k, s], (kf.H @ kf.x).ravel(), atol=1e-9)
+                np.testing.assert_allclose(cov[i, k, s], kf.H @ kf.P @ kf.H.T + kf.R, atol=1e-9)
+            np.testing.assert_allclose(step_probs[i, s], imm.mu, atol=1e-12)
+
+
+def filtered_reference(track: np.ndarray) -> IMMEstimator:
+    imm = reference_imm(PARAMS, track[0])
+    imm.update(track[0].reshape(2, 1))
+    for z in track[1:]:
+        imm.predict()
+        imm.update(z.reshape(2, 1))
+    return imm
+
+
+def test_default_forecast_is_each_filterpy_model_predicting_alone():
+    tracks = sample_tracks()[1:3]
+    system = build_system(PARAMS, DT)
+    mean, cov, step_probs = imm_forecast(imm_filter(tracks, system), system, steps=PROTOCOL.fut_len)
+    for i, track in enumerate(tracks):
+        imm = filtered_reference(track)
+        probs = imm.mu.copy()
+        for s in range(PROTOCOL.fut_len):
+            probs = probs @ imm.M
+            for k, kf in enumerate(imm.filters):
+                kf.predict()
+                np.testing.assert_allclose(mean[i, k, s], (kf.H @ kf.x).ravel(), atol=1e-9)
+                np.testing.assert_allclose(cov[i, k, s], kf.H @ kf.P @ kf.H.T + kf.R, atol=1e-9)
+            np.testing.assert_allclose(step_probs[i, s], probs, atol=1e-12)
+
+
+def test_step_probs_follow_the_markov_chain():
+    tracks = sample_tracks()
+    system = build_system(PARAMS, DT)
+    filtered = imm_filter(tracks, system)
+    _, _, step_probs = imm_forecast(filtered, system, steps=PROTOCOL.fut_len)
+    for s in (0, 9, 24):
+        expected = filtered.mu @ np.linalg.matrix_power(system.M, s + 1)
+        np.testing.assert_allclose(step_probs[:, s], expected, atol=1e-12)
+
+
+def test_mixture_log_density_matches_scipy():
+    rng = np.random.default_rng(0)
+    mean = rng.normal(size=(2, 2, 3, 2))
+    a = rng.normal(size=(2, 2, 3, 2, 2))
+    cov = a @ np.swapaxes(a, -1, -2) + 0.5 * np.eye(2)
+    probs = rng.dirichlet([1, 1], size=(2, 3))
+    target = rng.normal(size=(2, 3, 2))
+    ours = mixture_log_density(mean, cov, probs, target)
+    for b in range(2):
+        for t in range(3):
+            dens = sum(probs[b, t, k] * multivariate_normal(mean[b, k, t], cov[b, k, t]).pdf(target[b, t])
+                       for k in range(2))
+            assert ours[b, t] == pytest.approx(np.log(dens), abs=1e-10)
+
+
+def test_constant_velocity_forecast_is_near_exact():
+    batch = synthetic_batch(50, PROTOCOL, seed=4, noise_m=0.0)
+    predictor = model()
+    predictor.set_state({"params": PARAMS.to_dict(), "dt": DT, "fit_report": {},
+                         "settings": {**predictor.settings}})
+    pred = predictor.predict(batch)
+    # cars travel up to 150 m in 5 s: CV extrapolates the line to a centimetre; CA, whose
+    # acceleration estimate carries a little prior bias, to 10 cm, far inside its own spread
+    error = np.linalg.norm(pred.mu - batch.fut[:, None], axis=-1)             # (N, K, T)
+    assert error[:, 0].max() < 0.01
+    assert error[:, 1].max() < 0.1
+    assert (error / np.linalg.norm(pred.sigma, axis=-1)).max() < 0.01
+
+
+def test_fit_recovers_the_synthetic_noise_and_predicts_valid_mixtures(fitted):
+    # synthetic_split: constant velocity plus 0.05 m white noise on every point, past and future
+    assert fitted.params.meas_std == pytest.approx((0.05, 0.05), rel=0.3)
+    assert fitted.fit_report["val_nll"] < 0          # a sharp density (m^-2) on held-out samples
+    batch = synthetic_batch(40, PROTOCOL, seed=5)
+    pred = fitted.predict(batch).validate(n=40, steps=PROTOCOL.fut_len)
+    assert pred.mu.shape == (40, 2, PROTOCOL.fut_len, 2)
+    assert pred.extras["step_probs"].shape == (40, PROTOCOL.fut_len, 2)
+    np.testing.assert_allclose(pred.probs, pred.extras["step_probs"].mean(1))
+    np.testing.assert_allclose(pred.extras["step_probs"].sum(-1), 1.0)
+    assert np.all(pred.sigma[:, :, 1:] >= pred.sigma[:, :, :-1] - 1e-12)   # uncertainty grows
+
+
+def test_fit_does_at_least_as_well_as_the_generating_model(fitted):
+    """The fitted forecast NLL on the fit subsample is no worse than the truth's (and the start's)."""
+    train = fitted._subsample(synthetic_split(300, PROTOCOL, seed=1), FAST_FIT["fit_samples"], seed=0)
+    start = replace(IMMParams(), **moment_priors(train.hist, DT))
+    truth = replace(start, meas_std=(0.05, 0.05), cv_accel_std=(1e-3, 1e-3), ca_accel_step_std=(1e-3, 1e-3))
+    truth_nll = forecast_nll(truth, DT, train.hist, train.fut, train.fut_mask)
+    start_nll = forecast_nll(start, DT, train.hist, train.fut, train.fut_mask)
+    assert fitted.fit_report["train_nll"] <= truth_nll < start_nll
+    assert fitted.fit_report["train_nll"] == pytest.approx(
+        forecast_nll(fitted.params, DT, train.hist, train.fut, train.fut_mask))
+
+
+def test_fit_is_deterministic_under_a_seed():
+    train, val = synthetic_split(200, PROTOCOL, seed=1), synthetic_split(20, PROTOCOL, seed=2)
+    small = {"fit_samples": 60, "max_evals": 30}
+    first, again = (model(seed=5, **small).fit(train, val) for _ in range(2))
+    assert again.params == first.params
+    batch = synthetic_batch(10, PROTOCOL, seed=6)
+    np.testing.assert_array_equal(again.predict(batch).mu, first.predict(batch).mu)
+    other_seed = model(seed=6, **small).fit(train, val)
+    assert other_seed.params != first.params          # the seed picks the fit subsample
+
+
+def test_save_load_round_trip_gives_identical_predictions(fitted, tmp_path):
+    path = tmp_path / "immkf.pkl"
+    fitted.save(path)
+    loaded = model(seed=99).load(path)
+    batch = synthetic_batch(20, PROTOCOL, seed=7)
+    a, b = fitted.predict(batch), loaded.predict(batch)
+    for name in ("mu", "sigma", "rho", "probs"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    np.testing.assert_array_equal(a.extras["step_probs"], b.extras["step_probs"])
+
+
+def test_forecast_with_mixing_is_valid(fitted):
+    state = fitted.get_state()
+    state["settings"]["forecast_mixing"] = True
+    plain = model()
+    plain.set_state(state)
+    batch = synthetic_batch(10, PROTOCOL, seed=8)
+    pred = plain.predict(batch).validate(n=10, steps=PROTOCOL.fut_len)
+    assert not np.allclose(pred.sigma, fitted.predict(batch).sigma)
+
+
+def test_bad_input_and_misuse_raise_bench_errors(fitted):
+    with pytest.raises(BenchError, match="before fit"):
+        model().predict(synthetic_batch(2, PROTOCOL))
+    bad = synthetic_batch(2, PROTOCOL)
+    bad.hist[0, 3, 1] = np.nan
+    with pytest.raises(BenchError, match="non-finite"):
+        fitted.predict(bad)
+    short = synthetic_batch(2, PROTOCOL.replace(hist_frames=10))
+    with pytest.raises(BenchError, match="hist must be"):
+        fitted.predict(short)
+    with pytest.raises(BenchError, match="unknown option"):
+        model(bogus=1)
+    with pytest.raises(BenchError, match="expected int"):
+        model(fit_samples="many")
+    other_rate = IMMKF(FitContext(PROTOCOL.replace(downsample=1)))
+    with pytest.raises(BenchError, match="dt"):
+        other_rate.set_state(fitted.get_state())
+
+
+def test_perf_figures_report_the_filterpy_ratio():
+    figures = immkf_perf_figures(n_samples=400, loop_samples=10, repeats=1)
+    (entry,) = figures
+    assert set(entry) >= {"name", "value", "unit", "baseline", "ratio"}
+    assert entry["unit"] == "samples/s"
+    assert entry["ratio"] == pytest.approx(entry["value"] / entry["baseline"])
+    assert entry["ratio"] > 1

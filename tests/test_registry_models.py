@@ -1,0 +1,57 @@
+"""Every registered model, through the registry: fit, predict, validate, determinism, save/load."""
+
+import numpy as np
+import pytest
+
+from benchmark import registry
+from benchmark.contracts import FitContext
+from benchmark.errors import UnknownName
+from benchmark.protocol import Protocol
+from benchmark.testing import synthetic_split
+
+MODELS = registry.names("model")
+
+
+def make(name, tmp_path, seed=0):
+    cls = registry.model(name)
+    ctx = FitContext(protocol=Protocol(), profile="quick", seed=seed, workdir=tmp_path / f"{name}-{seed}",
+                     progress=False, options=dict(cls.tiny_options))
+    ctx.workdir.mkdir(parents=True, exist_ok=True)
+    return cls(ctx)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return synthetic_split(256, seed=1), synthetic_split(64, seed=2), synthetic_split(32, seed=3)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_model_contract(name, data, tmp_path):
+    train, val, test = data
+    batch = test.gather(np.arange(len(test)))
+    model = make(name, tmp_path).fit(train, val)
+    pred = model.predict(batch).validate(n=len(batch), steps=Protocol().fut_len)
+    assert np.isfinite(pred.mu).all()
+    again = make(name, tmp_path / "again").fit(train, val).predict(batch)
+    np.testing.assert_array_equal(pred.mu, again.mu)
+    np.testing.assert_array_equal(pred.sigma, again.sigma)
+    model.save(tmp_path / "m.pkl")
+    loaded = make(name, tmp_path / "loaded").load(tmp_path / "m.pkl").predict(batch)
+    np.testing.assert_array_equal(pred.mu, loaded.mu)
+    np.testing.assert_array_equal(pred.probs, loaded.probs)
+
+
+def test_builtin_models_are_registered():
+    assert "cv" in MODELS
+
+
+def test_unknown_model_lists_valid_names():
+    with pytest.raises(UnknownName, match="valid models: .*cv"):
+        registry.model("no-such-model")
+
+
+def test_cv_is_exact_on_constant_velocity(tmp_path):
+    train = synthetic_split(64, noise_m=0.0)
+    model = make("cv", tmp_path).fit(train, train)
+    batch = synthetic_split(16, seed=5, noise_m=0.0).gather(np.arange(16))
+    np.testing.assert_allclose(model.predict(batch).mu[:, 0], batch.fut, atol=1e-4)
