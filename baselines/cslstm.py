@@ -85,8 +85,7 @@ class ConvSocialPooling(nn.Module):
         self.conv3x3 = nn.Conv2d(channels, sizes["soc_conv"], 3)
         self.conv3x1 = nn.Conv2d(sizes["soc_conv"], sizes["conv_3x1"], (3, 1))
         self.pool = nn.MaxPool2d((2, 1), padding=(1, 0))
-        pooled_height = (cells - 4) // 2 + 1
-        self.out_size = sizes["conv_3x1"] * pooled_height * (lanes - 2)
+        self.out_size = conv_pooling_size(sizes, cells, lanes)
 
     def forward(self, grid: Tensor) -> Tensor:
         x = F.leaky_relu(self.conv3x3(grid), LEAK)
@@ -94,11 +93,16 @@ class ConvSocialPooling(nn.Module):
         return self.pool(x).flatten(1)
 
 
+def conv_pooling_size(sizes: dict, cells: int, lanes: int) -> int:
+    """Width of ConvSocialPooling's output: conv_3x1 x ((cells - 4) // 2 + 1) x (lanes - 2)."""
+    return sizes["conv_3x1"] * ((cells - 4) // 2 + 1) * (lanes - 2)
+
+
 class FCSocialPooling(nn.Module):
     """Fully connected social pooling (the S-LSTM row): flatten the grid, Linear, LeakyReLU.
 
-    (B, E, cells, lanes) -> (B, out_size); out_size defaults to the conv pooling's output size
-    so that both baselines hand the decoder a context of the same width.
+    (B, E, cells, lanes) -> (B, out_size); the network sets out_size to the conv pooling's
+    width (80 on 13 x 3) so that both baselines hand the decoder a context of the same width.
     """
 
     def __init__(self, channels: int, cells: int, lanes: int, out_size: int):
@@ -144,11 +148,11 @@ class SocialEncoderDecoder(nn.Module):
                              f" neighbours for {self.lanes} x {self.cells} cells")
         self.encoder = TrackEncoder(sizes["input_embedding"], sizes["encoder"])
         self.dynamics = nn.Linear(sizes["encoder"], sizes["dynamics_embedding"])
-        conv = ConvSocialPooling(sizes["encoder"], sizes, self.cells, self.lanes)
         if pooling == "conv":
-            self.pooling = conv
+            self.pooling = ConvSocialPooling(sizes["encoder"], sizes, self.cells, self.lanes)
         elif pooling == "fc":
-            self.pooling = FCSocialPooling(sizes["encoder"], self.cells, self.lanes, conv.out_size)
+            width = max(1, conv_pooling_size(sizes, self.cells, self.lanes))
+            self.pooling = FCSocialPooling(sizes["encoder"], self.cells, self.lanes, width)
         else:
             raise ValueError(f"pooling must be 'conv' or 'fc', got {pooling!r}")
         context = self.pooling.out_size + sizes["dynamics_embedding"]
@@ -211,6 +215,7 @@ class SocialLSTMPredictor(TorchPredictor):
     """
 
     option_defaults: ClassVar[dict] = {"hidden_scale": 1.0}
+    tiny_options: ClassVar[dict] = dict(TorchPredictor.tiny_options, hidden_scale="0.25")
     pooling: str = "conv"
     maneuvers: bool = False
 

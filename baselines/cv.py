@@ -29,7 +29,7 @@ class ConstantVelocity(Predictor):
         steps = np.arange(1, self.context.protocol.fut_len + 1)
         return hist[:, -1][:, None] + steps[None, :, None] * velocity[:, None]
 
-    def fit(self, train: SampleSet, val: SampleSet) -> "ConstantVelocity":
+    def fit(self, train: SampleSet, val: SampleSet) -> ConstantVelocity:
         T = self.context.protocol.fut_len
         s2, cross, count = np.zeros((T, 2)), np.zeros(T), np.zeros(T)
         for batch in train.batches(8192):

@@ -82,6 +82,7 @@ class IMMParams:
     accel_std: tuple = (0.5, 2.0)
     pos_prior_std: float = 10.0
     init_probs: tuple = (0.5, 0.5)
+    accel_tau: tuple = (2.0, 2.0)
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -112,10 +113,15 @@ class IMMSystem:
 
 # ----------------------------------------------------------------------------- model matrices
 
-def kinematic_blocks(dt: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Per-axis (F, unit Q) 3x3 blocks over [p, v, a] for each model; Q scales by a variance."""
+def kinematic_blocks(dt: float, accel_tau: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per-axis (F, unit Q) 3x3 blocks over [p, v, a] for each model; Q scales by a variance.
+
+    The `ca` acceleration decays as a_{k+1} = alpha a_k + w_k, alpha = exp(-dt / accel_tau)
+    (a discrete Singer model; accel_tau = inf is constant acceleration).
+    """
+    alpha = float(np.exp(-dt / accel_tau))
     f_cv = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
-    f_ca = np.array([[1.0, dt, dt * dt / 2], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    f_ca = np.array([[1.0, dt, dt * dt / 2], [0.0, 1.0, dt], [0.0, 0.0, alpha]])
     gain_cv = np.array([dt * dt / 2, dt, 0.0])        # piecewise-constant acceleration
     gain_ca = np.array([dt * dt / 2, dt, 1.0])        # acceleration increment per step
     return {"cv": (f_cv, np.outer(gain_cv, gain_cv)), "ca": (f_ca, np.outer(gain_ca, gain_ca))}
@@ -139,10 +145,11 @@ def transition_matrix(stay_prob) -> np.ndarray:
 
 def build_system(params: IMMParams, dt: float) -> IMMSystem:
     """The IMM matrices of `params` at a step of `dt` seconds."""
-    blocks = kinematic_blocks(dt)
+    blocks = [kinematic_blocks(dt, tau) for tau in params.accel_tau]      # lateral, longitudinal
     noise = {"cv": np.asarray(params.cv_accel_std), "ca": np.asarray(params.ca_accel_step_std)}
-    F = np.stack([per_axis((blocks[m][0], blocks[m][0])) for m in MODEL_NAMES])
-    Q = np.stack([per_axis([blocks[m][1] * s ** 2 for s in noise[m]]) for m in MODEL_NAMES])
+    F = np.stack([per_axis([axis[m][0] for axis in blocks]) for m in MODEL_NAMES])
+    Q = np.stack([per_axis([axis[m][1] * s ** 2 for axis, s in zip(blocks, noise[m], strict=True)])
+                  for m in MODEL_NAMES])
     H = np.zeros((2, STATE_DIM))
     H[0, 0] = H[1, 3] = 1.0
     R = np.diag(np.square(params.meas_std)).astype(float)
@@ -337,22 +344,27 @@ def _floats(values) -> tuple:
 
 
 def params_to_vector(params: IMMParams) -> np.ndarray:
-    """Search coordinates: log of the six noise stds, logit of the two stay probabilities."""
+    """Search coordinates: log of the six noise stds, logit of the two stay probabilities, log tau."""
     stds = np.log(np.concatenate([params.meas_std, params.cv_accel_std, params.ca_accel_step_std]))
     stay = np.asarray(params.stay_prob)
-    return np.concatenate([stds, np.log(stay / (1 - stay))])
+    return np.concatenate([stds, np.log(stay / (1 - stay)), np.log(params.accel_tau)])
 
 
 def vector_to_params(theta: np.ndarray, base: IMMParams) -> IMMParams:
     stds = np.exp(theta[:6])
-    stay = 1.0 / (1.0 + np.exp(-theta[6:]))
+    stay = 1.0 / (1.0 + np.exp(-theta[6:8]))
     return replace(base, meas_std=_floats(stds[0:2]), cv_accel_std=_floats(stds[2:4]),
-                   ca_accel_step_std=_floats(stds[4:6]), stay_prob=_floats(stay))
+                   ca_accel_step_std=_floats(stds[4:6]), stay_prob=_floats(stay),
+                   accel_tau=_floats(np.exp(theta[8:10])))
+
+
+TAU_BOUNDS_S = (0.05, 100.0)
 
 
 def search_bounds() -> list[tuple[float, float]]:
-    """Bounds of the search coordinates: stds in [1e-3, 30], stay probabilities in [0.5, 0.999]."""
-    return [(np.log(1e-3), np.log(30.0))] * 6 + [(0.0, np.log(0.999 / 0.001))] * 2
+    """Bounds: stds in [1e-3, 30], stay probabilities in [0.5, 0.999], accel_tau in TAU_BOUNDS_S."""
+    return ([(np.log(1e-3), np.log(30.0))] * 6 + [(0.0, np.log(0.999 / 0.001))] * 2
+            + [tuple(np.log(TAU_BOUNDS_S))] * 2)
 
 
 def fit_params(hist, fut, fut_mask, dt: float, start: IMMParams = IMMParams(), mixing: bool = False,
@@ -464,8 +476,10 @@ class IMMKF(Predictor):
                                              self.settings["forecast_mixing"])
         sigma = np.sqrt(np.stack([cov[..., 0, 0], cov[..., 1, 1]], -1))
         rho = cov[..., 0, 1] / (sigma[..., 0] * sigma[..., 1])
+        # the IMM's own point forecast is the combined (probability-weighted) estimate per step
+        point = np.einsum("ntk,nktd->ntd", step_probs, mean)
         return Prediction(mu=mean, sigma=sigma, rho=rho, probs=step_probs.mean(1),
-                          extras={"step_probs": step_probs, "filtered_probs": filtered.mu})
+                          extras={"step_probs": step_probs, "filtered_probs": filtered.mu, "point": point})
 
     def get_state(self) -> dict:
         if self.params is None:

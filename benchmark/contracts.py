@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import pickle
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Optional
+from typing import Any
 
 import numpy as np
 
@@ -62,16 +63,19 @@ class Prediction:
     lat_probs (N, L)       float  optional predicted lateral maneuver probabilities
     lon_probs (N, M)       float  optional predicted longitudinal maneuver probabilities
     mode_maneuvers (K, 2)  int    optional (lat, lon) class of each mode, 0-based
-    extras    dict                optional per-sample arrays (e.g. attention weights)
+    extras    dict                optional per-sample arrays: "step_probs" (N, T, K) mode weights per
+                                  step (used for NLL when present); "point" (N, T, 2) the model's own
+                                  point forecast when it is not one mode (the IMM combined estimate),
+                                  scored under mode selection 'predicted'; "attention" (N, G), ...
     """
 
     mu: np.ndarray
     sigma: np.ndarray
     rho: np.ndarray
     probs: np.ndarray
-    lat_probs: Optional[np.ndarray] = None
-    lon_probs: Optional[np.ndarray] = None
-    mode_maneuvers: Optional[np.ndarray] = None
+    lat_probs: np.ndarray | None = None
+    lon_probs: np.ndarray | None = None
+    mode_maneuvers: np.ndarray | None = None
     extras: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -82,7 +86,7 @@ class Prediction:
         """(N, K, T)."""
         return self.mu.shape[:3]
 
-    def validate(self, n: Optional[int] = None, steps: Optional[int] = None) -> "Prediction":
+    def validate(self, n: int | None = None, steps: int | None = None) -> Prediction:
         """Raise PredictionError unless every array has the documented shape and range."""
         if self.mu.ndim != 4 or self.mu.shape[-1] != 2:
             raise PredictionError(f"mu must be (N, K, T, 2), got {self.mu.shape}")
@@ -112,7 +116,7 @@ class Prediction:
         return self
 
     @classmethod
-    def concatenate(cls, parts: list["Prediction"]) -> "Prediction":
+    def concatenate(cls, parts: list[Prediction]) -> Prediction:
         """Join predictions of consecutive batches along the sample axis."""
         def cat(name):
             arrs = [getattr(p, name) for p in parts]
@@ -138,7 +142,7 @@ class SampleSet(ABC):
         """Batch of the samples at `indices` (positions 0..len-1)."""
 
     def batches(self, batch_size: int, shuffle: bool = False,
-                rng: Optional[np.random.Generator] = None) -> Iterator[Batch]:
+                rng: np.random.Generator | None = None) -> Iterator[Batch]:
         """Every sample once, in order or shuffled with `rng`; the last batch may be smaller."""
         order = np.arange(len(self))
         if shuffle:
@@ -160,7 +164,7 @@ class FitContext:
     profile: str = "quick"
     device: str = "cpu"
     seed: int = 0
-    workdir: Optional[Path] = None
+    workdir: Path | None = None
     progress: bool = True
     train_fraction: float = 1.0
     options: dict = field(default_factory=dict)
@@ -182,7 +186,7 @@ class Predictor(ABC):
         self.context = context
 
     @abstractmethod
-    def fit(self, train: SampleSet, val: SampleSet) -> "Predictor": ...
+    def fit(self, train: SampleSet, val: SampleSet) -> Predictor: ...
 
     @abstractmethod
     def predict(self, batch: Batch) -> Prediction: ...
@@ -201,7 +205,7 @@ class Predictor(ABC):
             pickle.dump({"model": self.name, "state": self.get_state()}, fh)
         tmp.replace(path)
 
-    def load(self, path: Path) -> "Predictor":
+    def load(self, path: Path) -> Predictor:
         with open(path, "rb") as fh:
             blob = pickle.load(fh)
         if blob["model"] != self.name:

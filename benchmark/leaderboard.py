@@ -104,8 +104,8 @@ def reported_maneuver(dataset: str, n_horizons: int):
     name, label = REPORTED_AS.get(dataset, (None, None))
     if name != "NGSIM":
         return []
-    return [[row["split"], f"{row['model']} ({label})"] + [_num(row.get(f"rmse_{h}s")) for h in range(1, n_horizons + 1)]
-            for row in read_reported("table2")]
+    return [[row["split"], f"{row['model']} ({label})"]
+            + [_num(row.get(f"rmse_{h}s")) for h in range(1, n_horizons + 1)] for row in read_reported("table2")]
 
 
 def _num(text):

@@ -26,11 +26,13 @@ def gaussian_log_density(mu, sigma, rho, xy):
 def mixture_nll(mu, sigma, rho, probs, fut):
     """Per-step negative log-likelihood of the mixture, nats with densities in m^-2, (N, T).
 
-    mu, sigma (N, K, T, 2); rho (N, K, T); probs (N, K); fut (N, T, 2).
+    mu, sigma (N, K, T, 2); rho (N, K, T); fut (N, T, 2); probs (N, K), or (N, T, K) for
+    mixture weights that change along the horizon (e.g. IMM mode probabilities).
     """
     log_n = gaussian_log_density(mu, sigma, rho, fut[:, None])                    # (N, K, T)
+    weights = probs[:, :, None] if probs.ndim == 2 else probs.transpose(0, 2, 1)
     with np.errstate(divide="ignore"):
-        log_w = np.log(probs)[:, :, None] + log_n
+        log_w = np.log(weights) + log_n
     top = log_w.max(1, keepdims=True)
     top = np.where(np.isfinite(top), top, 0.0)
     return -(top[:, 0] + np.log(np.exp(log_w - top).sum(1)))

@@ -38,7 +38,8 @@ def synthetic_tracks(rows: int, seed: int = 0, track_len: int = 400, recordings:
     tracks["t"] = tracks["frame"] / 10.0
     tracks = tracks.astype({"recording": "int64", "vehicle_id": "int64", "frame": "int64", "lane": "int64",
                             "vclass": "int64", "accel": "float64", "length": "float64", "width": "float64"})
-    return TrackData(validate_tracks(sort_tracks(tracks)), {r: {"location": "us-101"} for r in range(1, recordings + 1)})
+    recs = {r: {"location": "us-101"} for r in range(1, recordings + 1)}
+    return TrackData(validate_tracks(sort_tracks(tracks)), recs)
 
 
 def core_figures(rows: int = 1_000_000) -> list[dict]:
@@ -72,7 +73,7 @@ def _optional(module: str, function: str):
 
     try:
         return getattr(importlib.import_module(module), function)()
-    except (ImportError, AttributeError) as exc:
+    except Exception as exc:  # noqa: BLE001 - one failing group must not hide the others' figures
         return [{"name": f"{module}.{function} unavailable: {exc}", "value": float("nan"), "unit": "-"}]
 
 

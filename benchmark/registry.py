@@ -11,7 +11,7 @@ Groups: `bench.models` (Predictor subclasses), `bench.datasets` (DatasetAdapter 
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from importlib.metadata import entry_points
 
 from benchmark.errors import BenchError, UnknownName
@@ -19,7 +19,7 @@ from benchmark.errors import BenchError, UnknownName
 GROUPS = {"model": "bench.models", "dataset": "bench.datasets", "protocol": "bench.protocols"}
 
 
-@lru_cache(maxsize=None)
+@cache
 def _entry_points(kind: str) -> dict:
     return {ep.name: ep for ep in entry_points(group=GROUPS[kind])}
 

@@ -6,6 +6,7 @@ had finished; a rerun with the same configuration reuses those results unless `f
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -21,8 +22,6 @@ from benchmark.protocol import with_overrides
 from benchmark.results import config_key, provenance, result_path, write_json
 from benchmark.scoring import SampleScores, score_batch, summarise
 from benchmark.windowing import split_sets
-
-import dataclasses
 
 EVAL_BATCH = 2048
 
@@ -91,14 +90,24 @@ def evaluate(predictor, test, protocol, progress=True) -> tuple[SampleScores, fl
     return SampleScores.concatenate(parts), time.perf_counter() - start
 
 
-def check_usable(tracks, index, meta, protocol):
-    """BadInput naming the source file of any recording that yields no sample."""
+def check_usable(tracks, index, meta, protocol, adapter):
+    """BadInput naming the source file of a recording that yields no sample.
+
+    Adapters whose files are short scenes by design (CommonRoad) set `allow_unusable_recordings`:
+    such recordings are then named in a warning instead.
+    """
+    import sys
+
     with_samples = set(np.unique(np.asarray(tracks.recording)[np.asarray(index.row)]).tolist())
     for number, info in sorted(meta["recordings"].items(), key=lambda kv: int(kv[0])):
-        if int(number) not in with_samples:
-            raise BadInput(info.get("source", f"recording {number}"),
-                           f"no usable vehicle: none has {protocol.min_past_rows + 1} rows (3 s of history "
-                           "at 10 Hz) and a later frame")
+        if int(number) in with_samples:
+            continue
+        what = (f"no usable vehicle: none has {protocol.min_past_rows + 1} rows ({protocol.min_past_rows} "
+                "frames of history) and a later frame")
+        source = info.get("source", f"recording {number}")
+        if not getattr(adapter, "allow_unusable_recordings", False) or not with_samples:
+            raise BadInput(source, what)
+        print(f"bench: warning: {source}: {what}; it adds no sample", file=sys.stderr)
 
 
 def prepare(cfg: RunConfig):
@@ -111,7 +120,7 @@ def prepare(cfg: RunConfig):
     protocol = with_overrides(base, proto_sets)
     tracks, index, meta = load_or_build(adapter, cfg.data_dir, data_options, protocol,
                                         rebuild=cfg.rebuild_cache, progress=cfg.progress)
-    check_usable(tracks, index, meta, protocol)
+    check_usable(tracks, index, meta, protocol, adapter)
     splits = split_sets(tracks, index, protocol)
     for name, split in splits.items():
         if len(split) == 0:
@@ -146,9 +155,9 @@ def run_model(cfg, name, protocol, options, train, splits, meta, key, path) -> d
     cls = registry.model(name)
     workdir = cache_root() / "checkpoints" / f"{name}-{key}"
     workdir.mkdir(parents=True, exist_ok=True)
+    # the runner has already cut the training split to cfg.train_fraction for every model alike
     ctx = FitContext(protocol=protocol, profile=cfg.profile, device=cfg.device, seed=cfg.seed,
-                     workdir=workdir, progress=cfg.progress, train_fraction=cfg.train_fraction,
-                     options=options)
+                     workdir=workdir, progress=cfg.progress, train_fraction=1.0, options=options)
     predictor = cls(ctx)
     start = time.perf_counter()
     predictor.fit(train, splits["val"])

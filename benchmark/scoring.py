@@ -46,8 +46,11 @@ def score_batch(pred: Prediction, batch: Batch, protocol: Protocol) -> SampleSco
     ade = metrics.mode_ade(mu, fut, mask)
     mode = metrics.select_mode(pred.probs, protocol.mode, pred.mode_maneuvers, batch.lat, batch.lon, ade)
     chosen = mu[np.arange(len(batch)), mode]
+    if protocol.mode == "predicted" and "point" in pred.extras:
+        chosen = np.asarray(pred.extras["point"], np.float64)
+    weights = pred.extras.get("step_probs", pred.probs)          # per-step weights where given
     nll = metrics.mixture_nll(mu, pred.sigma.astype(np.float64), pred.rho.astype(np.float64),
-                              pred.probs.astype(np.float64), fut)
+                              np.asarray(weights, np.float64), fut)
 
     def hits(probs, labels):
         return np.full(len(batch), np.nan) if probs is None else (probs.argmax(1) == labels).astype(float)

@@ -26,6 +26,7 @@ def synthetic_batch(n: int, protocol: Protocol = Protocol(), seed: int = 0,
     fut = t_fut[None, :, None] * vel[:, None, :] + rng.normal(0, noise_m, (n, T, 2))
     fut_mask = np.ones((n, T), bool)
     nbr_mask = rng.random((n, G)) < neighbor_rate
+    nbr_mask[:, (protocol.grid_lanes // 2) * protocol.grid_cells + protocol.grid_cells // 2] = False  # the ego's cell
     lane = np.arange(G) // protocol.grid_cells - 1
     cell = np.arange(G) % protocol.grid_cells - protocol.grid_cells // 2
     offset = np.stack([lane * 3.7, cell * protocol.grid_cell_m], 1)                # (G, 2)

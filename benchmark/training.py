@@ -209,6 +209,7 @@ def training_subset(train: SampleSet, fraction: float, seed: int) -> SampleSet:
 
 
 class TorchPredictor(Predictor):
+    tiny_options: ClassVar[dict] = {"max_train_batches": "2", "max_val_batches": "1", "batch_size": "32"}
     """A Predictor backed by a torch network trained by the shared trainer.
 
     Subclasses implement `build_network` and `hyperparameters`; they may override `loss`.

@@ -282,7 +282,7 @@ class WindowedSplit(SampleSet):
     def __len__(self) -> int:
         return len(self.positions)
 
-    def subset(self, keep: np.ndarray) -> "WindowedSplit":
+    def subset(self, keep: np.ndarray) -> WindowedSplit:
         """The same split restricted to positions `keep` (e.g. a training fraction)."""
         return WindowedSplit(self.tracks, self.index, self.positions[keep], self.protocol)
 

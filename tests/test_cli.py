@@ -47,8 +47,10 @@ def test_rerun_reuses_finished_results(ngsim_dir, tmp_path, capsys):
 @pytest.mark.parametrize("args, message", [
     (["run", "--models", "nope", "--dataset", "ngsim"], "unknown model 'nope'; valid models:"),
     (["run", "--models", "cv", "--dataset", "nope"], "unknown dataset 'nope'; valid datasets:"),
-    (["run", "--models", "cv", "--dataset", "ngsim", "--protocol", "nope"], "unknown protocol 'nope'; valid protocols: deo2018"),
-    (["run", "--models", "cv", "--dataset", "ngsim", "--set", "bogus=1"], "--set bogus: not a protocol field"),
+    (["run", "--models", "cv", "--dataset", "ngsim", "--protocol", "nope"],
+     "unknown protocol 'nope'; valid protocols: deo2018"),
+    (["run", "--models", "cv", "--dataset", "ngsim", "--set", "bogus=1"],
+     "--set bogus: not a protocol field"),
 ])
 def test_unknown_names_exit_2(args, message, capsys):
     assert main(args + ["--no-progress"]) == 2

@@ -45,8 +45,17 @@ def test_one_recording_per_aligned_scene_group(data):
 
 @needs_us101
 def test_merged_vehicle_lists_both_scenes(data):
-    sources = data.meta["obstacles"][1][468]
-    assert sources == [("USA_US101-2_1_T-1.xml", 468), ("USA_US101-2_2_T-1.xml", 468)]
+    merged = [v for v, src in data.meta["obstacles"][1].items() if ("USA_US101-2_1_T-1.xml", 468) in src]
+    assert len(merged) == 1
+    assert data.meta["obstacles"][1][merged[0]] == [("USA_US101-2_1_T-1.xml", 468), ("USA_US101-2_2_T-1.xml", 468)]
+
+
+@needs_us101
+def test_vehicle_ids_count_from_one_in_order_of_entry(data):
+    first = data.tracks.groupby(["recording", "vehicle_id"]).frame.min().reset_index()
+    for _, group in first.groupby("recording"):
+        assert group.vehicle_id.tolist() == list(range(1, len(group) + 1))
+        assert group.frame.is_monotonic_increasing
 
 
 @needs_us101

@@ -97,3 +97,29 @@ def test_nll_unit_shift_between_feet_and_metres():
     nll_ft = metrics.mixture_nll(mu * ft, sigma * ft, rho, probs, fut * ft)
     np.testing.assert_allclose(nll_ft - nll_m, 2 * np.log(ft), atol=1e-12)
     assert 2 * np.log(ft) == pytest.approx(2.376, abs=1e-3)
+
+
+def test_mixture_nll_with_per_step_weights():
+    mu = np.array([[[[0.0, 0.0], [0.0, 0.0]], [[9.0, 9.0], [9.0, 9.0]]]])   # (1, 2 modes, 2 steps, 2)
+    sigma, rho, fut = np.ones((1, 2, 2, 2)), np.zeros((1, 2, 2)), np.zeros((1, 2, 2))
+    step_probs = np.array([[[1.0, 0.0], [0.5, 0.5]]])                          # (1, T, K)
+    nll = metrics.mixture_nll(mu, sigma, rho, step_probs, fut)
+    far = np.exp(-81.0)                                                        # mode 2 density ratio
+    assert nll[0, 0] == pytest.approx(np.log(2 * np.pi))
+    assert nll[0, 1] == pytest.approx(np.log(2 * np.pi) - np.log(0.5 * (1 + far)))
+
+
+def test_scoring_uses_a_models_own_point_forecast_under_predicted_mode():
+    from benchmark.contracts import Prediction
+    from benchmark.protocol import Protocol
+    from benchmark.scoring import score_batch
+    from benchmark.testing import synthetic_batch
+
+    batch = synthetic_batch(3, noise_m=0.0)
+    T = Protocol().fut_len
+    mu = np.stack([batch.fut + 1.0, batch.fut - 1.0], 1).astype(np.float64)     # both modes off by (1, 1)
+    pred = Prediction(mu, np.ones((3, 2, T, 2)), np.zeros((3, 2, T)), np.full((3, 2), 0.5),
+                      extras={"point": batch.fut.astype(np.float64)})
+    assert np.allclose(score_batch(pred, batch, Protocol()).sq, 0.0, atol=1e-9)
+    pred.extras.pop("point")
+    assert np.allclose(score_batch(pred, batch, Protocol()).sq, 2.0, atol=1e-5)

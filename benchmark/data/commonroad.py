@@ -295,6 +295,19 @@ def vehicle_ids(nodes: pd.DataFrame) -> pd.Series:
     return pd.Series(new, index=first.track.to_numpy())
 
 
+def number_by_entry(tracks: pd.DataFrame):
+    """Vehicle ids 1..N per recording in order of entry (first frame, then obstacle id), as NGSIM
+    numbers its vehicles; obstacle ids are arbitrary, and the protocol splits by id fraction.
+    Returns the renumbered, re-sorted table and {(recording, old id): new id}."""
+    first = tracks.groupby(["recording", "vehicle_id"], sort=False)["frame"].min().reset_index()
+    first = first.sort_values(["recording", "frame", "vehicle_id"])
+    first["new"] = first.groupby("recording").cumcount() + 1
+    mapping = {(int(r), int(v)): int(n) for r, v, n in zip(first.recording, first.vehicle_id, first.new)}
+    new = pd.MultiIndex.from_frame(tracks[["recording", "vehicle_id"]]).map(
+        lambda key: mapping[(int(key[0]), int(key[1]))])
+    return sort_tracks(tracks.assign(vehicle_id=np.asarray(new, np.int64))), mapping
+
+
 def central_difference(values: np.ndarray, tracks: np.ndarray, dt: float) -> np.ndarray:
     """d values / dt within each track (rows sorted by track, time); one-sided at the ends."""
     if values.size == 0:
@@ -330,9 +343,10 @@ def recording_tracks(scenes: list[Scene], states: pd.DataFrame, vid: np.ndarray,
 
 
 class CommonRoadAdapter(DatasetAdapter):
+    allow_unusable_recordings = True      # some scenes are shorter than a 3 s history + future
     name = "commonroad"
     description = "CommonRoad XML scenarios (e.g. NGSIM US-101 2018b), overlapping scenes merged"
-    version = "1"
+    version = "2"
     option_names = ()
 
     def files(self, data_dir, options):
@@ -371,7 +385,8 @@ class CommonRoadAdapter(DatasetAdapter):
             obstacles[number] = {
                 int(v): [(names[s], int(o)) for s, o in zip(g.scene, g.obstacle_id, strict=True)]
                 for v, g in origin.sort_values("scene").groupby("vehicle_id")}
-        tracks = sort_tracks(pd.concat(parts, ignore_index=True))
+        tracks, renumber = number_by_entry(sort_tracks(pd.concat(parts, ignore_index=True)))
+        obstacles = {rec: {renumber[(rec, v)]: o for v, o in obs.items()} for rec, obs in obstacles.items()}
         meta = {"rate_hz": 1.0 / dt, "obstacles": obstacles,
                 "dropped_obstacles": {s.path.name: s.dropped for s in scenes if s.dropped}}
         return TrackData(validate_tracks(tracks, source=str(data_dir)), recordings, meta)
