@@ -6,8 +6,11 @@ m/s, m/s^2; x lateral, y longitudinal). Two kinematic models act on it, axis by 
 - ``cv`` constant velocity, embedded in the CA state with zeroed acceleration rows: the transition
   sets a = 0, and the process noise is a piecewise-constant white acceleration of std
   ``cv_accel_std`` per axis (filterpy's ``Q_discrete_white_noise(2, dt, var)`` on [p, v]).
-- ``ca`` constant acceleration; the noise is a white acceleration increment per step of std
-  ``ca_accel_step_std`` (``Q_discrete_white_noise(3, dt, var)`` on [p, v, a]).
+- ``ca`` decaying (Singer-type) acceleration: a_{k+1} = alpha a_k + w_k with
+  alpha = exp(-dt / ``accel_tau``) per axis, so a forecast extrapolates an acceleration that fades
+  with time constant tau instead of 0.5 a t^2 for 5 s (tau = inf is constant acceleration); w_k
+  enters as a white acceleration increment per step of std ``ca_accel_step_std`` (the
+  ``Q_discrete_white_noise(3, dt, var)`` pattern on [p, v, a]).
 
 Both observe the position with white noise of std ``meas_std`` per axis. ``M[i, j]`` is the
 probability of switching from model i to model j within one step (filterpy's convention). No
@@ -35,15 +38,29 @@ weights over the T steps (the single vector that minimises the summed KL diverge
 sum_s KL(mu_s || p)); the exact step weights are in ``extras["step_probs"]`` (N, T, K) and the
 filtered mode probabilities at t in ``extras["filtered_probs"]`` (N, K).
 
+The IMM's point forecast ``extras["point"]`` (N, T, 2) is the probability-weighted mean of the
+components; with the law-of-total-covariance spread it forms the combined (moment-matched)
+Gaussian, the IMM's classical single output (``combined_forecast``).
+
 Fitting (``IMMKF.fit``). (1) Moment estimates on the training histories give the priors of the
 first state: mean and std of the velocity over the first four intervals, and the std of the
-acceleration between the first and last four intervals. (2) The six noise stds and the two
-diagonal entries of M maximise the mean forecast log-likelihood of the training futures (the
-benchmark's NLL objective, masked steps excluded) on a subsample drawn with ``context.seed``, by
-scipy's L-BFGS-B (finite-difference gradients; deterministic) in bounded log / logit
-coordinates. The fitted values are predictive, not physical, noise levels: the objective only
-sees forecasts.
-The validation NLL of the fitted filter is kept in ``fit_report``.
+acceleration between the first and last four intervals. (2) The six noise stds, the two diagonal
+entries of M and the two ``accel_tau`` are fitted on a training subsample drawn with
+``context.seed`` by scipy's L-BFGS-B (finite-difference gradients; deterministic) in bounded
+log / logit coordinates, minimising the mean forecast NLL of the training futures (masked steps
+excluded) under option ``fit_objective``:
+
+- ``combined`` (default): the NLL under the combined Gaussian around the point forecast. It
+  charges the point forecast's error directly, so every component's mean has to be useful.
+- ``mixture``: the NLL under the K-component mixture (the benchmark's NLL). It lets the ``ca``
+  component become a broad catch-all whose mean follows noise; on sim-us101 that fit had the lower
+  mixture NLL but a point forecast worse than constant velocity at every horizon, which is why
+  it is not the default.
+- ``both``: the sum of the two, a compromise that keeps most of the mixture NLL; its search is
+  slower to settle (on sim-us101 it needed max_evals ~900 to beat constant velocity at 1 s).
+
+The fitted values are predictive, not physical, noise levels: the objective only sees forecasts.
+``fit_report`` keeps the minimised loss and both validation NLLs.
 """
 
 from __future__ import annotations
@@ -70,7 +87,8 @@ class IMMParams:
 
     meas_std m, cv_accel_std m/s^2, ca_accel_step_std m/s^2 per step, stay_prob = diag(M) per model,
     vel_mean / vel_std m/s and accel_std m/s^2 of the prior at the first history point,
-    pos_prior_std m (diffuse: the first update sets the position), init_probs per model.
+    pos_prior_std m (diffuse: the first update sets the position), init_probs per model,
+    accel_tau s: time constant of the decaying acceleration of the ``ca`` model.
     """
 
     meas_std: tuple = (0.1, 0.1)
@@ -311,12 +329,48 @@ def mixture_log_density(mean, cov, step_probs, target):
     return peak + np.log(np.exp(log_comp - peak[:, None]).sum(1))
 
 
-def forecast_nll(params: IMMParams, dt: float, hist, fut, fut_mask, mixing: bool = False) -> float:
-    """Mean negative log-likelihood (nats, density in m^-2) of the unmasked future points."""
+def combined_forecast(mean, cov, step_probs):
+    """The IMM's combined forecast: the moment-matched Gaussian of the mixture at every step.
+
+    mean (B, K, T, 2), cov (B, K, T, 2, 2), step_probs (B, T, K) -> point (B, T, 2) m (the
+    probability-weighted mean) and point_cov (B, T, 2, 2) m^2 (law of total covariance).
+    """
+    weights = np.swapaxes(step_probs, 1, 2)[..., None]         # (B, K, T, 1)
+    point = (weights * mean).sum(1)
+    spread = mean - point[:, None]
+    outer = spread[..., :, None] * spread[..., None, :]
+    return point, (weights[..., None] * (cov + outer)).sum(1)
+
+
+def gaussian_log_density(mean, cov, target):
+    """log N(target; mean, cov) per sample and step (B, T); mean, target (B, T, 2), cov (B, T, 2, 2)."""
+    cov_inv, log_det = inv_2x2(cov)
+    diff = target - mean
+    return -0.5 * (np.einsum("bti,btij,btj->bt", diff, cov_inv, diff) + log_det) - LOG_2PI
+
+
+FIT_OBJECTIVES = ("combined", "mixture", "both")
+
+
+def forecast_losses(params: IMMParams, dt: float, hist, fut, fut_mask, mixing: bool = False) -> dict:
+    """Mean negative log-likelihoods (nats, densities in m^-2) of the unmasked future points.
+
+    "mixture": under the K-component forecast mixture (the benchmark's NLL); "combined": under
+    the single moment-matched Gaussian around the point forecast (see combined_forecast);
+    "both": their sum.
+    """
     system = build_system(params, dt)
     mean, cov, step_probs = imm_forecast(imm_filter(hist, system), system, fut.shape[1], mixing)
-    log_p = mixture_log_density(mean, cov, step_probs, np.asarray(fut, dtype=np.float64))
-    return float(-log_p[fut_mask].mean())
+    target = np.asarray(fut, dtype=np.float64)
+    point, point_cov = combined_forecast(mean, cov, step_probs)
+    losses = {"mixture": float(-mixture_log_density(mean, cov, step_probs, target)[fut_mask].mean()),
+              "combined": float(-gaussian_log_density(point, point_cov, target)[fut_mask].mean())}
+    return losses | {"both": losses["mixture"] + losses["combined"]}
+
+
+def forecast_nll(params: IMMParams, dt: float, hist, fut, fut_mask, mixing: bool = False) -> float:
+    """Mean negative log-likelihood of the unmasked future points under the forecast mixture."""
+    return forecast_losses(params, dt, hist, fut, fut_mask, mixing)["mixture"]
 
 
 # ----------------------------------------------------------------------------- fitting
@@ -368,21 +422,24 @@ def search_bounds() -> list[tuple[float, float]]:
 
 
 def fit_params(hist, fut, fut_mask, dt: float, start: IMMParams = IMMParams(), mixing: bool = False,
-               max_evals: int = 300) -> tuple[IMMParams, float]:
-    """Moment priors, then a bounded L-BFGS-B search of the forecast NLL; returns (params, train NLL).
+               max_evals: int = 300, objective: str = "combined") -> tuple[IMMParams, float]:
+    """Moment priors, then a bounded L-BFGS-B search of one of the forecast_losses.
 
-    Gradients are finite differences, so `max_evals` (which caps the filter runs) buys about
-    max_evals / 9 iterations; the search is deterministic.
+    Returns (params, the minimised loss on the fit samples). Gradients are finite differences,
+    so `max_evals` (which caps the filter runs) buys about max_evals / 11 iterations; the search
+    is deterministic.
     """
+    if objective not in FIT_OBJECTIVES:
+        raise BenchError(f"immkf: unknown fit objective '{objective}'; valid: {', '.join(FIT_OBJECTIVES)}")
     base = replace(start, **moment_priors(hist, dt))
 
-    def objective(theta):
-        value = forecast_nll(vector_to_params(theta, base), dt, hist, fut, fut_mask, mixing)
+    def loss(theta):
+        value = forecast_losses(vector_to_params(theta, base), dt, hist, fut, fut_mask, mixing)[objective]
         return value if np.isfinite(value) else np.inf
 
     bounds = search_bounds()
     theta0 = np.clip(params_to_vector(base), [lo for lo, _ in bounds], [hi for _, hi in bounds])
-    result = minimize(objective, theta0, method="L-BFGS-B", bounds=bounds, options={"maxfun": max_evals})
+    result = minimize(loss, theta0, method="L-BFGS-B", bounds=bounds, options={"maxfun": max_evals})
     return vector_to_params(result.x, base), float(result.fun)
 
 
@@ -390,18 +447,21 @@ def fit_params(hist, fut, fut_mask, dt: float, start: IMMParams = IMMParams(), m
 
 PROFILE_DEFAULTS = {"quick": {"fit_samples": 2000, "max_evals": 300},
                     "paper": {"fit_samples": 20000, "max_evals": 600}}
-OPTION_TYPES = {"fit_samples": int, "max_evals": int, "forecast_mixing": bool}
+OPTION_TYPES = {"fit_samples": int, "max_evals": int, "forecast_mixing": bool, "fit_objective": str}
 
 
 def parse_options(options: dict, profile: str) -> dict:
     """Model options (`--set immkf.key=value`) over the profile's defaults; BenchError if unknown."""
     if profile not in PROFILE_DEFAULTS:
         raise BenchError(f"immkf: unknown profile '{profile}'; valid: {', '.join(PROFILE_DEFAULTS)}")
-    settings = dict(PROFILE_DEFAULTS[profile], forecast_mixing=False)
+    settings = dict(PROFILE_DEFAULTS[profile], forecast_mixing=False, fit_objective="combined")
     for key, value in options.items():
         if key not in OPTION_TYPES:
             raise BenchError(f"immkf: unknown option '{key}'; valid: {', '.join(OPTION_TYPES)}")
         settings[key] = _convert(key, value)
+    if settings["fit_objective"] not in FIT_OBJECTIVES:
+        raise BenchError(f"immkf: option fit_objective={settings['fit_objective']}: expected one of "
+                         f"{', '.join(FIT_OBJECTIVES)}")
     return settings
 
 
@@ -438,15 +498,17 @@ class IMMKF(Predictor):
         self._check_hist(fit_set.hist)
         if not fit_set.fut_mask.any():
             raise BenchError("immkf: the training subsample has no observed future step to fit on")
-        self.params, train_nll = fit_params(
-            fit_set.hist, fit_set.fut, fit_set.fut_mask, self.dt,
-            mixing=self.settings["forecast_mixing"], max_evals=self.settings["max_evals"])
-        self.fit_report = {"train_nll": train_nll, "train_samples": len(fit_set)}
+        mixing = self.settings["forecast_mixing"]
+        self.params, train_loss = fit_params(
+            fit_set.hist, fit_set.fut, fit_set.fut_mask, self.dt, mixing=mixing,
+            max_evals=self.settings["max_evals"], objective=self.settings["fit_objective"])
+        self.fit_report = {"objective": self.settings["fit_objective"], "train_loss": train_loss,
+                           "train_samples": len(fit_set)}
         if len(val):
             val_set = self._subsample(val, self.settings["fit_samples"], self.context.seed)
-            self.fit_report["val_nll"] = forecast_nll(
-                self.params, self.dt, val_set.hist, val_set.fut, val_set.fut_mask,
-                self.settings["forecast_mixing"])
+            losses = forecast_losses(self.params, self.dt, val_set.hist, val_set.fut, val_set.fut_mask,
+                                     mixing)
+            self.fit_report |= {f"val_{name}_nll": losses[name] for name in ("mixture", "combined")}
         return self
 
     @staticmethod
@@ -476,8 +538,7 @@ class IMMKF(Predictor):
                                              self.settings["forecast_mixing"])
         sigma = np.sqrt(np.stack([cov[..., 0, 0], cov[..., 1, 1]], -1))
         rho = cov[..., 0, 1] / (sigma[..., 0] * sigma[..., 1])
-        # the IMM's own point forecast is the combined (probability-weighted) estimate per step
-        point = np.einsum("ntk,nktd->ntd", step_probs, mean)
+        point, _ = combined_forecast(mean, cov, step_probs)
         return Prediction(mu=mean, sigma=sigma, rho=rho, probs=step_probs.mean(1),
                           extras={"step_probs": step_probs, "filtered_probs": filtered.mu, "point": point})
 

@@ -66,3 +66,11 @@ def _throughput(model: TorchPredictor, data) -> tuple[float, float]:
 def _synchronise(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
+
+
+def baseline_perf_figures(n_samples: int = 1024, seed: int = 0, **kwargs) -> list[dict]:
+    """Training and inference samples/s of S-LSTM, CS-LSTM and CS-LSTM(M) on the same batches."""
+    from baselines.cslstm import CSLSTM, CSLSTMManeuver
+    from baselines.slstm import SLSTM
+
+    return neural_perf_figures([SLSTM, CSLSTM, CSLSTMManeuver], n_samples=n_samples, seed=seed, **kwargs)

@@ -59,10 +59,14 @@ def load_or_build(adapter, data_dir, options: dict, protocol, rebuild=False, pro
     directory = cache_root() / "index" / f"{adapter.name}-{key}"
     if directory.is_dir() and not rebuild:
         return _load(directory)
-    data = adapter.load(data_dir, options, progress=progress)
-    tracks, index = build_index(data, protocol, progress=progress)
+    if hasattr(adapter, "index"):          # pre-windowed formats (.mat files) bring their own index
+        tracks, index, recordings = adapter.index(data_dir, options, protocol, progress=progress)
+    else:
+        data = adapter.load(data_dir, options, progress=progress)
+        tracks, index = build_index(data, protocol, progress=progress)
+        recordings = data.recordings
     meta = {"key": key, "fingerprint": fingerprint, "rows": int(len(tracks.frame)),
-            "recordings": {str(k): v for k, v in data.recordings.items()}, "dataset_meta_keys": sorted(data.meta)}
+            "recordings": {str(k): v for k, v in recordings.items()}}
     directory.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=".building-"))
     try:

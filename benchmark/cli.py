@@ -79,6 +79,44 @@ def cmd_leaderboard(args):
         print(path)
 
 
+def cmd_audit(args):
+    from benchmark.audit import audit, render_audit
+    from benchmark.leaderboard import group_basename, group_results
+    from benchmark.results import load_results
+
+    runs = Path(args.runs)
+    results = load_results(runs) if runs.is_dir() else []
+    if not results:
+        raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+    out = Path(args.out or runs)
+    out.mkdir(parents=True, exist_ok=True)
+    for key, group in group_results(results).items():
+        cap = (f"Convention audit on {key[0]}, protocol {key[1]}, profile {key[2]}: RMSE (m) of the stored test "
+               "predictions re-scored under each switch, and its change from the run's own scoring. 'as released' = "
+               "oracle maneuvers + polar error (metres and radians mixed) + window-averaged horizons.")
+        rows = audit(group, runs)
+        for fmt in ("md", "tex"):
+            path = out / f"audit__{group_basename(key)}.{fmt}"
+            path.write_text(render_audit(rows, group[0]["horizons_s"], fmt, cap))
+            if fmt == "md":
+                print(path.read_text())
+            print(path)
+
+
+def cmd_reproduce(args):
+    from benchmark.reproduce import reproduce
+    from benchmark.runner import RunConfig
+
+    check_device(args.device)
+    out = Path(args.out or f"runs/reproduce-{args.suite}")
+    base = RunConfig(models=[], dataset=args.dataset, data_dir=args.data_dir, protocol=args.protocol,
+                     sets=parse_sets(args.set), seed=args.seed, profile=args.profile, device=args.device, out=out,
+                     progress=not args.no_progress, n_boot=args.bootstrap)
+    tables = Path(args.tables or f"leaderboards/reproduce/{args.suite}")
+    for path in reproduce(args.suite, base, tables, n_boot=args.bootstrap):
+        print(path)
+
+
 def cmd_perf(args):
     from benchmark.perf import run_perf
 
@@ -134,14 +172,35 @@ def build_parser() -> argparse.ArgumentParser:
     ls.set_defaults(func=cmd_list)
 
     lb = sub.add_parser("leaderboard", help="render stored results as Markdown and LaTeX tables")
-    lb.add_argument("--runs", default="runs")
+    lb.add_argument("--runs", default="leaderboards/runs",
+                    help="stored results (default: the committed ones, re-rendered in place)")
     lb.add_argument("--out", default="leaderboards")
     lb.set_defaults(func=cmd_leaderboard)
+
+    au = sub.add_parser("audit", help="re-score stored predictions under each evaluation convention")
+    au.add_argument("--runs", default="runs")
+    au.add_argument("--out", help="where to write the tables (default: the runs directory)")
+    au.set_defaults(func=cmd_audit)
+
+    rp = sub.add_parser("reproduce", help="the BAT paper's experiment suites")
+    rp.add_argument("suite", help="table1 | table2 | table3 | threshold | fraction")
+    rp.add_argument("--dataset", default=DEFAULT_DATASET)
+    rp.add_argument("--data-dir")
+    rp.add_argument("--protocol", default="bat2024")
+    rp.add_argument("--set", action="append", metavar="KEY=VALUE")
+    rp.add_argument("--seed", type=int, default=0)
+    rp.add_argument("--profile", choices=("quick", "paper"), default="quick")
+    rp.add_argument("--device", default="cpu")
+    rp.add_argument("--out", help="results directory (default runs/reproduce-SUITE)")
+    rp.add_argument("--tables", help="tables directory (default leaderboards/reproduce/SUITE)")
+    rp.add_argument("--bootstrap", type=int, default=1000)
+    rp.add_argument("--no-progress", action="store_true")
+    rp.set_defaults(func=cmd_reproduce)
 
     pf = sub.add_parser("perf", help="performance figures, one per line")
     pf.add_argument("--json", action="store_true")
     pf.add_argument("--rows", type=int, default=1_000_000, help="raw rows of the generated indexing input")
-    pf.add_argument("--only", help="comma-separated figure groups (core, immkf, graph, neural)")
+    pf.add_argument("--only", help="comma-separated figure groups (core, immkf, graph, neural, bat)")
     pf.set_defaults(func=cmd_perf)
 
     d = sub.add_parser("data", help="dataset tools")

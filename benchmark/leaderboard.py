@@ -31,7 +31,8 @@ def group_results(results: list[dict]) -> dict:
     groups = defaultdict(list)
     for r in results:
         groups[(r["dataset"], r["protocol"]["name"], r["profile"])].append(r)
-    return {k: sorted(v, key=lambda r: (r["model"], r["seed"])) for k, v in sorted(groups.items())}
+    return {k: sorted(v, key=lambda r: (r["model"], r.get("variant", ""), r["seed"]))
+            for k, v in sorted(groups.items())}
 
 
 def read_reported(table: str, directory: Path = REPORTED_DIR) -> list[dict]:
@@ -77,7 +78,7 @@ def _bold_best(rows, first_value_col, fmt, block_col=None):
 def caption(results: list[dict], what: str, units: str) -> str:
     r = results[0]
     p = r["protocol"]
-    models = ", ".join(sorted({x["model"] for x in results}))
+    models = ", ".join(sorted({label(x) for x in results}))
     n = r["splits"]["overall"]["n"]
     return (f"{what} on {r['dataset']} — protocol {p['name']} (error frame {p['error_frame']}, "
             f"horizon {p['horizon']}, mode {p['mode']}, t_h {p['hist_frames'] / p['rate_hz']:g} s, "
@@ -89,8 +90,14 @@ def horizon_headers(results):
     return [f"{h:g} s" for h in results[0]["horizons_s"]]
 
 
+def label(result) -> str:
+    """Row label: the model name, plus its variant (options, training fraction) if any."""
+    variant = result.get("variant", "")
+    return f"{result['model']} [{variant}]" if variant else result["model"]
+
+
 def overall_rows(results, key="rmse_m"):
-    return [[r["model"]] + list(r["splits"]["overall"][key]) for r in results]
+    return [[label(r)] + list(r["splits"]["overall"][key]) for r in results]
 
 
 def reported_overall(dataset: str, n_horizons: int):
@@ -116,7 +123,7 @@ def maneuver_rows(results):
     rows = []
     for split in SUBSETS:
         for r in results:
-            rows.append([split, r["model"]] + list(r["splits"][split]["rmse_m"]))
+            rows.append([split, label(r)] + list(r["splits"][split]["rmse_m"]))
     return rows
 
 

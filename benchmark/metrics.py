@@ -142,3 +142,25 @@ def bootstrap_rmse(sq, mask, steps, rule: str, n_boot: int = 200, seed: int = 0,
         draws[b] = at_horizons(rmse_from_sums(weights @ sq0, weights @ mask), steps, rule)
     alpha = (1 - level) / 2
     return np.nanquantile(draws, alpha, axis=0), np.nanquantile(draws, 1 - alpha, axis=0)
+
+
+def paired_bootstrap_diff(sq_a, sq_b, mask, steps, rule: str, n_boot: int = 1000, seed: int = 0,
+                          level: float = 0.95):
+    """RMSE(a) - RMSE(b) per horizon on the same samples, with a paired percentile interval.
+
+    sq_a, sq_b (N, T) per-sample squared errors of two models on identical samples; mask (N, T).
+    Each resample draws samples (not errors) so both models see the same draw. Returns three (H,).
+    """
+    def rmse(weights, sq):
+        return at_horizons(rmse_from_sums(weights @ np.where(mask, sq, 0.0), weights @ mask), steps, rule)
+
+    n = len(sq_a)
+    mask = np.asarray(mask, np.float64)
+    diff = rmse(np.ones(n), sq_a) - rmse(np.ones(n), sq_b)
+    rng = np.random.default_rng(seed)
+    draws = np.empty((n_boot, len(steps)))
+    for b in range(n_boot):
+        w = np.bincount(rng.integers(0, n, n), minlength=n).astype(np.float64)
+        draws[b] = rmse(w, sq_a) - rmse(w, sq_b)
+    alpha = (1 - level) / 2
+    return diff, np.nanquantile(draws, alpha, axis=0), np.nanquantile(draws, 1 - alpha, axis=0)

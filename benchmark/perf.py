@@ -81,7 +81,8 @@ GROUPS = {
     "core": None,
     "immkf": ("baselines.immkf", "immkf_perf_figures"),
     "graph": ("bat.perf", "graph_perf_figures"),
-    "neural": ("bat.perf_model", "bat_perf_figures"),
+    "neural": ("baselines.neural_perf", "baseline_perf_figures"),
+    "bat": ("bat.perf_model", "bat_perf_figures"),
 }
 
 

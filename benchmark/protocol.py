@@ -96,7 +96,21 @@ class Protocol:
 
 PRESETS: dict[str, Protocol] = {
     "deo2018": Protocol(),
+    "bat2024": Protocol(
+        name="bat2024", description="BAT paper's stated setup (Liao et al. 2024): 3 lateral x 3 longitudinal "
+        "maneuvers (brake < 0.8, accelerate > 1.25 speed ratio), t_h 3 s, t_f 5 s",
+        accel_ratio=1.25, num_lon=3),
+    "bat2024-round": Protocol(
+        name="bat2024-round", description="BAT paper's rounD setup: as bat2024 with t_h 2 s, t_f 4 s (1-4 s horizons)",
+        accel_ratio=1.25, num_lon=3, hist_frames=20, fut_frames=40, min_past_rows=20,
+        horizon_steps=(4, 9, 14, 19)),
+    "hasan2021": Protocol(
+        name="hasan2021", description="Hasan et al. evaluation (the code BAT's first release was built on): "
+        "deo2018 windows and labels, horizon RMSE averaged over each 1 s window",
+        horizon="window"),
 }
+# The released BAT evaluation, as switches over any preset (see `bench audit`).
+AS_RELEASED = {"mode": "oracle", "error_frame": "polar", "horizon": "window"}
 
 
 def get_protocol(name: str) -> Protocol:

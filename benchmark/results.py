@@ -38,12 +38,26 @@ def config_key(model, dataset, protocol: dict, profile, seed, data_fingerprint, 
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def variant_label(options: dict, train_fraction: float) -> str:
+    """'' for a model run as registered; else e.g. 'radius_ft=0' or 'train 25%'."""
+    parts = [f"{k}={v}" for k, v in sorted(options.items())]
+    if train_fraction != 1:
+        parts.append(f"train {train_fraction:.0%}")
+    return ", ".join(parts)
+
+
+def _safe(text: str, limit: int = 40) -> str:
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in text)
+    if safe != text or len(safe) > limit:
+        safe = safe[:30] + "-" + hashlib.sha256(text.encode()).hexdigest()[:8]
+    return safe
+
+
 def result_path(out_dir: Path, result: dict) -> Path:
-    protocol = result["protocol"]["name"]
-    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in protocol)
-    if safe != protocol or len(safe) > 40:
-        safe = safe[:30] + "-" + hashlib.sha256(protocol.encode()).hexdigest()[:8]
-    name = f"{result['dataset']}__{result['model']}__{safe}__{result['profile']}__seed{result['seed']}.json"
+    variant = result.get("variant", "")
+    tag = f"__{_safe(variant)}" if variant else ""
+    name = (f"{result['dataset']}__{result['model']}{tag}__{_safe(result['protocol']['name'])}"
+            f"__{result['profile']}__seed{result['seed']}.json")
     return Path(out_dir) / name
 
 

@@ -18,8 +18,9 @@ from benchmark import registry
 from benchmark.cache import cache_root, load_or_build
 from benchmark.contracts import FitContext
 from benchmark.errors import BadInput, BenchError
+from benchmark.predictions import PredictionWriter, preds_dir
 from benchmark.protocol import with_overrides
-from benchmark.results import config_key, provenance, result_path, write_json
+from benchmark.results import config_key, provenance, result_path, variant_label, write_json
 from benchmark.scoring import SampleScores, score_batch, summarise
 from benchmark.windowing import split_sets
 
@@ -78,7 +79,8 @@ def train_subset(train, fraction: float, seed: int):
     return train.subset(keep)
 
 
-def evaluate(predictor, test, protocol, progress=True) -> tuple[SampleScores, float]:
+def evaluate(predictor, test, protocol, progress=True, writer=None) -> tuple[SampleScores, float]:
+    """Score `predictor` on every test sample; stream the predictions into `writer` if given."""
     from tqdm import tqdm
 
     start = time.perf_counter()
@@ -86,7 +88,10 @@ def evaluate(predictor, test, protocol, progress=True) -> tuple[SampleScores, fl
     batches = test.batches(EVAL_BATCH)
     total = -(-len(test) // EVAL_BATCH)
     for batch in tqdm(batches, total=total, desc=f"evaluating {predictor.name}", disable=not progress):
-        parts.append(score_batch(predictor.predict(batch), batch, protocol))
+        pred = predictor.predict(batch)
+        parts.append(score_batch(pred, batch, protocol))
+        if writer is not None:
+            writer.add(pred, batch)
     return SampleScores.concatenate(parts), time.perf_counter() - start
 
 
@@ -139,7 +144,8 @@ def run(cfg: RunConfig) -> list[dict]:
         key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, meta["fingerprint"],
                          model_options[name], cfg.train_fraction)
         draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(),
-                 "profile": cfg.profile, "seed": cfg.seed}
+                 "profile": cfg.profile, "seed": cfg.seed,
+                 "variant": variant_label(model_options[name], cfg.train_fraction)}
         path = result_path(cfg.out, draft)
         if path.exists() and not cfg.force:
             old = json.loads(path.read_text())
@@ -162,10 +168,17 @@ def run_model(cfg, name, protocol, options, train, splits, meta, key, path) -> d
     start = time.perf_counter()
     predictor.fit(train, splits["val"])
     train_seconds = time.perf_counter() - start
-    scores, eval_seconds = evaluate(predictor, splits["test"], protocol, cfg.progress)
+    writer = PredictionWriter(preds_dir(path), len(splits["test"]))
+    try:
+        scores, eval_seconds = evaluate(predictor, splits["test"], protocol, cfg.progress, writer)
+        writer.close()
+    except BaseException:
+        writer.abort()
+        raise
     result = {
         "kind": "bench-result", "schema": 1, "config_key": key,
         "model": name, "model_description": cls.description, "model_options": options,
+        "variant": variant_label(options, cfg.train_fraction),
         "dataset": cfg.dataset, "data_fingerprint": meta["fingerprint"], "data_dir": cfg.data_dir,
         "protocol": protocol.to_dict(), "profile": cfg.profile, "seed": cfg.seed,
         "device": cfg.device, "train_fraction": cfg.train_fraction,
@@ -174,6 +187,7 @@ def run_model(cfg, name, protocol, options, train, splits, meta, key, path) -> d
         "splits": summarise(scores, protocol, n_boot=cfg.n_boot, seed=cfg.seed),
         "train_seconds": round(train_seconds, 3), "eval_seconds": round(eval_seconds, 3),
         "provenance": provenance(),
+        "predictions": preds_dir(path).name,
     }
     write_json(path, result)
     return result

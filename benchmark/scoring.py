@@ -40,12 +40,18 @@ class SampleScores:
 
 
 def score_batch(pred: Prediction, batch: Batch, protocol: Protocol) -> SampleScores:
-    pred.validate(n=len(batch), steps=protocol.fut_len)
-    fut, mask = batch.fut.astype(np.float64), batch.fut_mask
+    return score_arrays(pred, batch.fut, batch.fut_mask, batch.lat, batch.lon, batch.subset, protocol)
+
+
+def score_arrays(pred: Prediction, fut, fut_mask, lat, lon, subset, protocol: Protocol) -> SampleScores:
+    """Per-sample scores of `pred` against fut (N, T, 2) / fut_mask (N, T) with labels lat, lon, subset (N,)."""
+    n = len(fut)
+    pred.validate(n=n, steps=protocol.fut_len)
+    fut, mask = np.asarray(fut, np.float64), np.asarray(fut_mask, bool)
     mu = pred.mu.astype(np.float64)
     ade = metrics.mode_ade(mu, fut, mask)
-    mode = metrics.select_mode(pred.probs, protocol.mode, pred.mode_maneuvers, batch.lat, batch.lon, ade)
-    chosen = mu[np.arange(len(batch)), mode]
+    mode = metrics.select_mode(pred.probs, protocol.mode, pred.mode_maneuvers, lat, lon, ade)
+    chosen = mu[np.arange(n), mode]
     if protocol.mode == "predicted" and "point" in pred.extras:
         chosen = np.asarray(pred.extras["point"], np.float64)
     weights = pred.extras.get("step_probs", pred.probs)          # per-step weights where given
@@ -53,12 +59,12 @@ def score_batch(pred: Prediction, batch: Batch, protocol: Protocol) -> SampleSco
                               np.asarray(weights, np.float64), fut)
 
     def hits(probs, labels):
-        return np.full(len(batch), np.nan) if probs is None else (probs.argmax(1) == labels).astype(float)
+        return np.full(n, np.nan) if probs is None else (probs.argmax(1) == labels).astype(float)
 
     return SampleScores(
         sq=metrics.frame_errors(chosen, fut, protocol.error_frame), nll=nll, mask=mask,
-        subset=batch.subset, min_ade=ade.min(1), min_fde=metrics.final_displacement(mu, fut, mask).min(1),
-        lat_hit=hits(pred.lat_probs, batch.lat), lon_hit=hits(pred.lon_probs, batch.lon))
+        subset=np.asarray(subset), min_ade=ade.min(1), min_fde=metrics.final_displacement(mu, fut, mask).min(1),
+        lat_hit=hits(pred.lat_probs, lat), lon_hit=hits(pred.lon_probs, lon))
 
 
 def _clean(values):

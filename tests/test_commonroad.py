@@ -15,6 +15,7 @@ import pytest
 from benchmark.data import commonroad as cr
 from benchmark.data.commonroad import CommonRoadAdapter
 from benchmark.errors import BadInput
+from tests.fixture_tools import load_error as _load_error
 
 US101 = Path(__file__).resolve().parents[2] / "shared" / "data" / "commonroad-us101"
 if not US101.is_dir():
@@ -209,10 +210,7 @@ def test_vehicle_id_collision_gets_next_free_id():
 # ---------------------------------------------------------------- bad input
 
 def load_error(directory):
-    with pytest.raises(BadInput) as info:
-        CommonRoadAdapter().load(directory, {}, progress=False)
-    assert info.value.exit_code == 2
-    return info.value
+    return _load_error(CommonRoadAdapter(), directory)
 
 
 def test_empty_xml(tmp_path):

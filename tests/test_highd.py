@@ -10,7 +10,6 @@ Markings: upper 8.0;11.75;15.5 (laneIds 2, 3), lower 18.0;21.75;25.5 (laneIds 5,
 10 Hz sample k sits at native frame f = 1 + 2.5 k.
 """
 
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +17,8 @@ import pytest
 
 from benchmark.data.highd import HighDAdapter
 from benchmark.errors import BadInput
+from tests.fixture_tools import copy_fixture, rewrite
+from tests.fixture_tools import load_error as _load_error
 
 FIXTURE = Path(__file__).parent / "fixtures" / "highd"
 
@@ -105,22 +106,11 @@ def test_recordings_option_and_files():
 
 @pytest.fixture
 def copy(tmp_path):
-    for p in FIXTURE.iterdir():
-        shutil.copy(p, tmp_path / p.name)
-    return tmp_path
-
-
-def rewrite(path, line, edit):
-    lines = path.read_text().splitlines()
-    lines[line - 1] = edit(lines[line - 1])
-    path.write_text("\n".join(lines) + "\n")
+    return copy_fixture(FIXTURE, tmp_path)
 
 
 def load_error(directory):
-    with pytest.raises(BadInput) as info:
-        HighDAdapter().load(directory, {}, progress=False)
-    assert info.value.exit_code == 2
-    return info.value
+    return _load_error(HighDAdapter(), directory)
 
 
 def test_missing_column_names_the_header(copy):

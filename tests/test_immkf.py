@@ -11,8 +11,11 @@ from scipy.stats import multivariate_normal
 
 from baselines.immkf import (
     IMMKF,
+    FilterResult,
     IMMParams,
     build_system,
+    combined_forecast,
+    forecast_losses,
     forecast_nll,
     imm_filter,
     imm_forecast,
@@ -29,7 +32,7 @@ PROTOCOL = Protocol()
 DT = PROTOCOL.dt
 PARAMS = IMMParams(meas_std=(0.15, 0.3), cv_accel_std=(0.4, 1.2), ca_accel_step_std=(0.2, 0.5),
                    stay_prob=(0.9, 0.8), vel_mean=(0.1, 20.0), vel_std=(1.5, 8.0),
-                   accel_std=(0.7, 2.5), pos_prior_std=10.0, init_probs=(0.6, 0.4))
+                   accel_std=(0.7, 2.5), pos_prior_std=10.0, init_probs=(0.6, 0.4), accel_tau=(0.5, 3.0))
 FAST_FIT = {"fit_samples": 150, "max_evals": 100}
 
 
@@ -48,16 +51,17 @@ def sample_tracks(seed: int = 3) -> np.ndarray:
 def reference_imm(params: IMMParams, z0: np.ndarray) -> IMMEstimator:
     """filterpy IMM built from filterpy's own noise helpers, independent of build_system."""
     f_cv = np.array([[1, DT, 0], [0, 1, 0], [0, 0, 0]], float)
-    f_ca = np.array([[1, DT, DT ** 2 / 2], [0, 1, DT], [0, 0, 1]], float)
+    f_ca = [np.array([[1, DT, DT ** 2 / 2], [0, 1, DT], [0, 0, np.exp(-DT / tau)]])
+            for tau in params.accel_tau]
     q_cv = [block_diag(Q_discrete_white_noise(2, DT, s ** 2), 0.0) for s in params.cv_accel_std]
     q_ca = [Q_discrete_white_noise(3, DT, s ** 2) for s in params.ca_accel_step_std]
     x0 = np.array([z0[0], params.vel_mean[0], 0, z0[1], params.vel_mean[1], 0.0]).reshape(6, 1)
     p0 = np.diag(np.square([params.pos_prior_std, params.vel_std[0], params.accel_std[0],
                             params.pos_prior_std, params.vel_std[1], params.accel_std[1]]))
     filters = []
-    for F, Q in ((f_cv, q_cv), (f_ca, q_ca)):
+    for F, Q in (((f_cv, f_cv), q_cv), (f_ca, q_ca)):
         kf = KalmanFilter(dim_x=6, dim_z=2)
-        kf.F, kf.Q = block_diag(F, F), block_diag(*Q)
+        kf.F, kf.Q = block_diag(*F), block_diag(*Q)
         kf.H = np.array([[1.0, 0, 0, 0, 0, 0], [0, 0, 0, 1.0, 0, 0]])
         kf.R = np.diag(np.square(params.meas_std))
         kf.x, kf.P = x0.copy(), p0.copy()
@@ -180,7 +184,8 @@ def test_constant_velocity_forecast_is_near_exact():
 def test_fit_recovers_the_synthetic_noise_and_predicts_valid_mixtures(fitted):
     # synthetic_split: constant velocity plus 0.05 m white noise on every point, past and future
     assert fitted.params.meas_std == pytest.approx((0.05, 0.05), rel=0.3)
-    assert fitted.fit_report["val_nll"] < 0          # a sharp density (m^-2) on held-out samples
+    assert fitted.fit_report["val_combined_nll"] < 0     # a sharp density (m^-2) on held-out samples
+    assert fitted.fit_report["val_mixture_nll"] < 0
     batch = synthetic_batch(40, PROTOCOL, seed=5)
     pred = fitted.predict(batch).validate(n=40, steps=PROTOCOL.fut_len)
     assert pred.mu.shape == (40, 2, PROTOCOL.fut_len, 2)
@@ -191,15 +196,79 @@ def test_fit_recovers_the_synthetic_noise_and_predicts_valid_mixtures(fitted):
 
 
 def test_fit_does_at_least_as_well_as_the_generating_model(fitted):
-    """The fitted forecast NLL on the fit subsample is no worse than the truth's (and the start's)."""
+    """The fitted combined NLL on the fit subsample is no worse than the truth's (and the start's)."""
     train = fitted._subsample(synthetic_split(300, PROTOCOL, seed=1), FAST_FIT["fit_samples"], seed=0)
     start = replace(IMMParams(), **moment_priors(train.hist, DT))
     truth = replace(start, meas_std=(0.05, 0.05), cv_accel_std=(1e-3, 1e-3), ca_accel_step_std=(1e-3, 1e-3))
-    truth_nll = forecast_nll(truth, DT, train.hist, train.fut, train.fut_mask)
-    start_nll = forecast_nll(start, DT, train.hist, train.fut, train.fut_mask)
-    assert fitted.fit_report["train_nll"] <= truth_nll < start_nll
-    assert fitted.fit_report["train_nll"] == pytest.approx(
-        forecast_nll(fitted.params, DT, train.hist, train.fut, train.fut_mask))
+
+    def combined_nll(params):
+        return forecast_losses(params, DT, train.hist, train.fut, train.fut_mask)["combined"]
+
+    assert fitted.fit_report["objective"] == "combined"
+    assert fitted.fit_report["train_loss"] <= combined_nll(truth) < combined_nll(start)
+    assert fitted.fit_report["train_loss"] == pytest.approx(combined_nll(fitted.params))
+
+
+def test_point_forecast_beats_last_difference_constant_velocity(fitted):
+    """On held-out CV tracks with 0.05 m noise the filtered point forecast beats differencing."""
+    batch = synthetic_batch(200, PROTOCOL, seed=9)
+    pred = fitted.predict(batch)
+    weighted = np.einsum("ntk,nktd->ntd", pred.extras["step_probs"], pred.mu)
+    np.testing.assert_allclose(pred.extras["point"], weighted, atol=1e-12)
+    steps = np.arange(1, PROTOCOL.fut_len + 1)[None, :, None]
+    last_difference = batch.hist[:, -1:] + steps * (batch.hist[:, -1:] - batch.hist[:, -2:-1])
+    rmse_imm = np.sqrt(((pred.extras["point"] - batch.fut) ** 2).sum(-1).mean(0))
+    rmse_cv = np.sqrt(((last_difference - batch.fut) ** 2).sum(-1).mean(0))
+    assert np.all(rmse_imm < rmse_cv)
+
+
+@pytest.mark.parametrize("objective", ["mixture", "both"])
+def test_other_objectives_report_the_loss_they_minimise(objective):
+    train, val = synthetic_split(200, PROTOCOL, seed=1), synthetic_split(20, PROTOCOL, seed=2)
+    fit = model(seed=0, fit_samples=60, max_evals=40, fit_objective=objective).fit(train, val)
+    used = fit._subsample(train, 60, seed=0)
+    mixture_nll = forecast_nll(fit.params, DT, used.hist, used.fut, used.fut_mask)
+    combined_nll = forecast_losses(fit.params, DT, used.hist, used.fut, used.fut_mask)["combined"]
+    expected = mixture_nll if objective == "mixture" else mixture_nll + combined_nll
+    assert fit.fit_report["objective"] == objective
+    assert fit.fit_report["train_loss"] == pytest.approx(expected)
+
+
+def test_decaying_acceleration_forecast_matches_the_closed_form():
+    """From x = [0, v, a] the ca mean follows a_k = alpha^k a, v_k = v + dt a (1 - alpha^k) / (1 - alpha)."""
+    params = replace(PARAMS, accel_tau=(0.7, 2.0))
+    system = build_system(params, DT)
+    x = np.zeros((1, 2, 6))
+    x[0, :, [1, 2, 4, 5]] = [[0.5], [1.0], [20.0], [-2.0]]
+    P = np.broadcast_to(np.eye(6), (1, 2, 6, 6)).copy()
+    result = FilterResult(x, P, np.array([[0.0, 1.0]]))
+    mean, _, _ = imm_forecast(result, system, steps=PROTOCOL.fut_len)
+    k = np.arange(PROTOCOL.fut_len + 1)[:, None]
+    alpha = np.exp(-DT / np.asarray(params.accel_tau))
+    v0, a0 = np.array([0.5, 20.0]), np.array([1.0, -2.0])
+    accel = alpha ** k * a0
+    vel = v0 + DT * a0 * (1 - alpha ** k) / (1 - alpha)
+    pos = np.cumsum(vel[:-1] * DT + accel[:-1] * DT ** 2 / 2, axis=0)
+    np.testing.assert_allclose(mean[0, 1], pos, atol=1e-9)
+    # the displacement owed to the acceleration stays below a tau^2 per unit of time ahead
+    excess = np.abs(pos - v0 * DT * k[1:])
+    assert np.all(excess <= np.abs(a0) * np.asarray(params.accel_tau) * DT * k[1:] + 1e-12)
+
+
+def test_combined_forecast_is_the_mixture_moments():
+    rng = np.random.default_rng(1)
+    mean = rng.normal(size=(2, 3, 4, 2))
+    a = rng.normal(size=(2, 3, 4, 2, 2))
+    cov = a @ np.swapaxes(a, -1, -2) + 0.1 * np.eye(2)
+    probs = rng.dirichlet([1, 1, 1], size=(2, 4))
+    point, point_cov = combined_forecast(mean, cov, probs)
+    for b in range(2):
+        for t in range(4):
+            w = probs[b, t]
+            m = sum(w[k] * mean[b, k, t] for k in range(3))
+            second = sum(w[k] * (cov[b, k, t] + np.outer(mean[b, k, t], mean[b, k, t])) for k in range(3))
+            np.testing.assert_allclose(point[b, t], m, atol=1e-12)
+            np.testing.assert_allclose(point_cov[b, t], second - np.outer(m, m), atol=1e-12)
 
 
 def test_fit_is_deterministic_under_a_seed():
@@ -248,6 +317,8 @@ def test_bad_input_and_misuse_raise_bench_errors(fitted):
         model(bogus=1)
     with pytest.raises(BenchError, match="expected int"):
         model(fit_samples="many")
+    with pytest.raises(BenchError, match="fit_objective"):
+        model(fit_objective="rmse")
     other_rate = IMMKF(FitContext(PROTOCOL.replace(downsample=1)))
     with pytest.raises(BenchError, match="dt"):
         other_rate.set_state(fitted.get_state())

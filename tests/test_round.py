@@ -10,14 +10,14 @@ Tracks (25 Hz frames f):
 10 Hz sample k sits at native frame f = 2.5 k (the recording starts at frame 0).
 """
 
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from benchmark.data.round import RoundAdapter
-from benchmark.errors import BadInput
+from tests.fixture_tools import copy_fixture, rewrite
+from tests.fixture_tools import load_error as _load_error
 
 FIXTURE = Path(__file__).parent / "fixtures" / "round"
 
@@ -66,22 +66,11 @@ def test_diagonal_heading(data):
 
 @pytest.fixture
 def copy(tmp_path):
-    for p in FIXTURE.iterdir():
-        shutil.copy(p, tmp_path / p.name)
-    return tmp_path
-
-
-def rewrite(path, line, edit):
-    lines = path.read_text().splitlines()
-    lines[line - 1] = edit(lines[line - 1])
-    path.write_text("\n".join(lines) + "\n")
+    return copy_fixture(FIXTURE, tmp_path)
 
 
 def load_error(directory):
-    with pytest.raises(BadInput) as info:
-        RoundAdapter().load(directory, {}, progress=False)
-    assert info.value.exit_code == 2
-    return info.value
+    return _load_error(RoundAdapter(), directory)
 
 
 def test_unknown_class(copy):

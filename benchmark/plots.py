@@ -1,0 +1,373 @@
+"""Paper-style figures from stored results and predictions (matplotlib Agg, PNG and PDF).
+
+- `plot_rmse`: RMSE against horizon per model / variant with the 95 % bootstrap band.
+- `plot_mixture_heatmap`: one sample's Gaussian-mixture density at 1..5 s (the BAT paper's Fig. 4).
+- `plot_attention_scene`: one scene, neighbours shaded by BAT's attention weights (Fig. 5).
+- `plot_threshold`: BAT's RMSE per horizon for the graph distance thresholds 0 / 25 / 50 ft.
+
+Road frame as in the paper's figures: longitudinal y (driving direction) along the horizontal axis,
+lateral x on the vertical axis with the right of the driver downwards; metres relative to the ego
+at t. Lane lines are drawn 3.7 m apart around the ego, an approximation (stated in each caption):
+stored predictions carry no lane geometry.
+"""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import LogNorm, Normalize  # noqa: E402
+from matplotlib.patches import Rectangle  # noqa: E402
+
+from benchmark.errors import BenchError  # noqa: E402
+from benchmark.leaderboard import group_results, label  # noqa: E402
+from benchmark.protocol import SUBSETS  # noqa: E402
+
+LANE_WIDTH_M = 3.7
+CAR_LENGTH_M, CAR_WIDTH_M = 4.5, 1.8
+LANE_NOTE = f"lane lines {LANE_WIDTH_M} m apart around the ego are approximate"
+SUBSET_CODES = {name: code for code, name in enumerate(SUBSETS)}
+PICK_RULES = {"lane-change": ("merge", "left", "right"), "keep": ("keep",), "any": SUBSETS}
+DENSITY_FLOOR = 1e-5      # log colour scale spans [peak * floor, peak]
+
+
+# ---------------------------------------------------------------------------- shared helpers
+
+def _figure_paths(out: Path) -> tuple[Path, Path]:
+    """`out` without a .png/.pdf suffix, plus each suffix (other dots in the name are kept)."""
+    out = Path(out)
+    stem = out.with_suffix("") if out.suffix.lower() in (".png", ".pdf") else out
+    return Path(f"{stem}.png"), Path(f"{stem}.pdf")
+
+
+def _save(fig, out: Path, caption: str) -> list[Path]:
+    """Put the wrapped caption under the axes, write PNG (150 dpi) and PDF, close the figure."""
+    fig.text(0.01, 0.01, textwrap.fill(caption, 150), fontsize=7, ha="left", va="bottom", wrap=True)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    paths = _figure_paths(out)
+    paths[0].parent.mkdir(parents=True, exist_ok=True)
+    for path in paths:
+        fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return list(paths)
+
+
+def _context(dataset: str | None, protocol_name: str | None) -> str:
+    return f"dataset {dataset or 'not given'}, protocol {protocol_name or 'not given'}"
+
+
+def _one_group(results: list[dict], what: str) -> tuple:
+    """The single (dataset, protocol name, profile) that `results` share, else BenchError."""
+    if not results:
+        raise BenchError(f"{what}: no results to plot")
+    groups = list(group_results(results))
+    if len(groups) > 1:
+        names = "; ".join(" / ".join(map(str, g)) for g in groups)
+        raise BenchError(f"{what}: results span {len(groups)} (dataset / protocol / profile) groups "
+                         f"({names}); plot one group at a time")
+    return groups[0]
+
+
+def _floats(values) -> np.ndarray:
+    """A JSON list with None for missing values -> float array with NaN."""
+    return np.array([np.nan if v is None else v for v in values], float)
+
+
+def _rmse_and_band(result: dict, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rmse, ci low, ci high) in metres per horizon of one result's split."""
+    if split not in result["splits"]:
+        raise BenchError(f"result {label(result)} has no split '{split}'; splits: {', '.join(result['splits'])}")
+    s = result["splits"][split]
+    low, high = s["rmse_ci95"]
+    return _floats(s["rmse_m"]), _floats(low), _floats(high)
+
+
+def _sample_row(arrays: dict, sample: int) -> int:
+    n = len(arrays["mu"])
+    if not 0 <= sample < n:
+        raise BenchError(f"sample {sample} out of range: the predictions hold {n} samples (0..{n - 1})")
+    return int(sample)
+
+
+def _draw_lanes(ax, lateral_extent_m: float):
+    """Dashed lane lines at +-W/2, +-3W/2, ... up to `lateral_extent_m` (ego centred in its lane)."""
+    k = np.arange(np.ceil(lateral_extent_m / LANE_WIDTH_M) + 1)
+    edges = np.concatenate([-(k + 0.5), k + 0.5]) * LANE_WIDTH_M
+    for x in edges[np.abs(edges) <= lateral_extent_m]:
+        ax.axhline(x, color="0.55", lw=0.8, ls="--", zorder=1)
+
+
+def _road_axes(ax, lateral_extent_m: float):
+    """Lateral x on the vertical axis, right of the driver downwards."""
+    ax.set_ylim(lateral_extent_m, -lateral_extent_m)
+    ax.set_xlabel("longitudinal y (m, driving direction →)")
+    ax.set_ylabel("lateral x (m, right of driver ↓)")
+    _draw_lanes(ax, lateral_extent_m)
+
+
+def _step_label(step: int, dt_s: float) -> str:
+    return f"{(step + 1) * dt_s:g} s"
+
+
+# ---------------------------------------------------------------------------- RMSE vs horizon
+
+def plot_rmse(results: list[dict], out: Path, split: str = "overall") -> list[Path]:
+    """RMSE (m) against horizon (s), one line per model / variant, 95 % bootstrap band.
+
+    `results` are `bench run` result dicts of one (dataset, protocol, profile) group; `out` is
+    the path stem, `.png` and `.pdf` are written. Returns the two paths.
+    """
+    dataset, protocol_name, profile = _one_group(results, "RMSE plot")
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for result in sorted(results, key=label):
+        horizons = np.asarray(result["horizons_s"], float)
+        rmse, low, high = _rmse_and_band(result, split)
+        line, = ax.plot(horizons, rmse, marker="o", label=label(result))
+        ax.fill_between(horizons, low, high, color=line.get_color(), alpha=0.2, lw=0)
+    ax.set(xlabel="prediction horizon (s)", ylabel="RMSE (m)", title=f"RMSE against horizon ({split} test set)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(title="model (band: 95 % bootstrap CI)", fontsize=8)
+    caption = (f"{_context(dataset, protocol_name)}, profile {profile}; split {split}; "
+               f"{_rmse_rule(results[0])}")
+    return _save(fig, out, caption)
+
+
+def _rmse_rule(result: dict) -> str:
+    p = result["protocol"]
+    return f"horizon rule {p['horizon']}, mode selection {p['mode']}, error frame {p['error_frame']}."
+
+
+# ---------------------------------------------------------------------------- mixture heat map
+
+def mixture_density(mu, sigma, rho, probs, points) -> np.ndarray:
+    """Gaussian-mixture density (m^-2) of the K modes at P points, for S steps at once.
+
+    mu, sigma (K, S, 2) means and standard deviations in metres; rho (K, S); probs (K,);
+    points (P, 2) in the same (x, y) frame. Returns (S, P).
+    """
+    d = (points[None, None, :, :] - mu[:, :, None, :]) / sigma[:, :, None, :]      # (K, S, P, 2)
+    r = rho[:, :, None]
+    one_minus = 1.0 - r ** 2
+    quad = (d[..., 0] ** 2 + d[..., 1] ** 2 - 2 * r * d[..., 0] * d[..., 1]) / one_minus
+    norm = 2 * np.pi * sigma[..., 0] * sigma[..., 1] * np.sqrt(1.0 - rho ** 2)      # (K, S)
+    dens = np.exp(-0.5 * quad) / norm[:, :, None]
+    return np.einsum("k,ksp->sp", probs, dens)
+
+
+def default_steps(fut_len: int, dt_s: float) -> list[int]:
+    """0-based future steps at whole seconds (1 s, 2 s, ...) within `fut_len` steps of `dt_s`."""
+    per_second = round(1.0 / dt_s)
+    return list(range(per_second - 1, fut_len, per_second))
+
+
+def _grid(arrays: dict, row: int, steps: list[int], cells: int = 300):
+    """Grid (x lateral, y longitudinal) in metres covering history, future and +-3 sigma of modes."""
+    mu, sigma = arrays["mu"][row][:, steps], arrays["sigma"][row][:, steps]
+    pts = np.concatenate([(mu - 3 * sigma).reshape(-1, 2), (mu + 3 * sigma).reshape(-1, 2),
+                          arrays["hist"][row], arrays["fut"][row][arrays["fut_mask"][row]]])
+    lat = max(np.abs(pts[:, 0]).max() + 1.0, 1.5 * LANE_WIDTH_M)
+    lon = np.linspace(pts[:, 1].min() - 2.0, pts[:, 1].max() + 2.0, cells)
+    return np.linspace(-lat, lat, cells // 3), lon
+
+
+def plot_mixture_heatmap(arrays: dict, sample: int, out: Path, protocol_name: str, *,
+                         dataset: str | None = None, model: str | None = None,
+                         dt_s: float = 0.2, steps: list[int] | None = None) -> list[Path]:
+    """Heat map of one sample's predicted mixture, summed over modes and over `steps`.
+
+    `arrays` as from `benchmark.predictions.load_predictions`; `steps` are 0-based future steps
+    (default: every whole second, 1..5 s at dt_s = 0.2 s). Log colour scale. Overlaid: the history,
+    the observed future and the most probable mode's mean path with its means at `steps`.
+    """
+    row = _sample_row(arrays, sample)
+    mu, sigma, rho, probs = (np.asarray(arrays[k][row], float) for k in ("mu", "sigma", "rho", "probs"))
+    steps = default_steps(mu.shape[1], dt_s) if steps is None else list(steps)
+    if not steps or min(steps) < 0 or max(steps) >= mu.shape[1]:
+        raise BenchError(f"heat map steps {steps} must lie in 0..{mu.shape[1] - 1}")
+    lat, lon = _grid(arrays, row, steps)
+    xx, yy = np.meshgrid(lat, lon, indexing="ij")                                   # (Lat, Lon)
+    points = np.stack([xx.ravel(), yy.ravel()], 1)
+    density = mixture_density(mu[:, steps], sigma[:, steps], rho[:, steps], probs, points).sum(0)
+    density = density.reshape(xx.shape)
+
+    fig, ax = plt.subplots(figsize=(11, 4))
+    peak = density.max()
+    mesh = ax.pcolormesh(lon, lat, np.ma.masked_less(density, peak * DENSITY_FLOOR), shading="auto",
+                         cmap="magma", norm=LogNorm(peak * DENSITY_FLOOR, peak), zorder=0)
+    fig.colorbar(mesh, ax=ax, label="mixture density summed over steps (m$^{-2}$)", pad=0.01)
+    _road_axes(ax, lat[-1])
+    _draw_paths(ax, arrays, row, mu, probs, steps, dt_s)
+    ax.set_title(f"Predicted Gaussian mixture of sample {row} at "
+                 f"{', '.join(_step_label(s, dt_s) for s in steps)}")
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
+    caption = (f"{_context(dataset, protocol_name)}; model {model or 'not given'}; sample {row} "
+               f"(ids {_ids(arrays, row)}); K = {len(probs)} modes, probabilities "
+               f"{', '.join(f'{p:.2f}' for p in probs)}; {LANE_NOTE}.")
+    return _save(fig, out, caption)
+
+
+def _draw_paths(ax, arrays, row, mu, probs, steps, dt_s):
+    hist, fut, mask = arrays["hist"][row], arrays["fut"][row], arrays["fut_mask"][row]
+    best = int(np.argmax(probs))
+    ax.plot(hist[:, 1], hist[:, 0], color="tab:blue", lw=2, label="history (3 s)")
+    ax.plot(fut[mask, 1], fut[mask, 0], color="white", lw=2, ls="--", label="observed future")
+    ax.plot(mu[best, :, 1], mu[best, :, 0], color="tab:cyan", lw=1.5,
+            label=f"most probable mode {best} (p = {probs[best]:.2f}) mean")
+    ax.scatter(mu[best, steps, 1], mu[best, steps, 0], color="tab:cyan", s=18, zorder=3)
+    ax.scatter([0], [0], marker="s", color="tab:blue", s=30, zorder=3, label="ego at t")
+
+
+def _ids(arrays: dict, row: int) -> str:
+    return "/".join(str(int(v)) for v in arrays["ids"][row]) if "ids" in arrays else "not stored"
+
+
+# ---------------------------------------------------------------------------- attention scene
+
+def plot_attention_scene(arrays: dict, sample: int, out: Path, protocol_name: str | None = None, *,
+                         dataset: str | None = None, model: str | None = None) -> list[Path]:
+    """One scene: ego at the origin, present neighbours as 4.5 x 1.8 m boxes shaded by attention.
+
+    Draws the ego history, observed future and most probable mode's mean path. Stored predictions
+    hold neighbour positions at t only (`nbr_pos`), so neighbour histories are not drawn.
+    BenchError if `arrays` has no `attention` (only BAT with its priority module stores it).
+    """
+    if "attention" not in arrays:
+        raise BenchError("these predictions store no 'attention' weights; only BAT models with the "
+                         "priority-aware module (bat, bat-cartesian, bat-nobehavior, bat-nointeraction) do")
+    row = _sample_row(arrays, sample)
+    present = np.asarray(arrays["nbr_mask"][row], bool)
+    positions, weights = np.asarray(arrays["nbr_pos"][row])[present], np.asarray(arrays["attention"][row])[present]
+    mu, probs = np.asarray(arrays["mu"][row], float), np.asarray(arrays["probs"][row], float)
+
+    fig, ax = plt.subplots(figsize=(11, 4))
+    norm = Normalize(0.0, max(float(weights.max(initial=0.0)), 1e-12))
+    _draw_cars(ax, positions, weights, norm)
+    _draw_scene_paths(ax, arrays, row, mu, probs)
+    lateral = max(np.abs(positions[:, 0]).max(initial=0.0) + CAR_WIDTH_M, 1.5 * LANE_WIDTH_M)
+    _road_axes(ax, lateral)
+    ax.set_aspect("equal", adjustable="datalim")
+    mappable = plt.cm.ScalarMappable(norm=norm, cmap="Reds")
+    fig.colorbar(mappable, ax=ax, label="attention weight", pad=0.01, fraction=0.03)
+    ax.set_title(f"Scene of sample {row}: {len(weights)} neighbours shaded by attention weight")
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
+    caption = (f"{_context(dataset, protocol_name)}; model {model or 'not given'}; sample {row} "
+               f"(ids {_ids(arrays, row)}); boxes {CAR_LENGTH_M} x {CAR_WIDTH_M} m centred on each "
+               f"neighbour's stored position at t (vehicle sizes not stored); {LANE_NOTE}.")
+    return _save(fig, out, caption)
+
+
+def _draw_cars(ax, positions, weights, norm):
+    """Neighbours shaded by weight; the ego as a blue box at the origin. positions (M, 2) (x, y)."""
+    cmap = plt.cm.Reds
+    for (x, y), w in zip(positions, weights):
+        ax.add_patch(Rectangle((y - CAR_LENGTH_M / 2, x - CAR_WIDTH_M / 2), CAR_LENGTH_M, CAR_WIDTH_M,
+                               facecolor=cmap(norm(w)), edgecolor="black", lw=0.8, zorder=2))
+        ax.annotate(f"{w:.2f}", (y, x), ha="center", va="center", fontsize=7, zorder=4)
+    ax.add_patch(Rectangle((-CAR_LENGTH_M / 2, -CAR_WIDTH_M / 2), CAR_LENGTH_M, CAR_WIDTH_M,
+                           facecolor="tab:blue", edgecolor="black", lw=0.8, zorder=2, label="ego at t"))
+
+
+def _draw_scene_paths(ax, arrays, row, mu, probs):
+    hist, fut, mask = arrays["hist"][row], arrays["fut"][row], arrays["fut_mask"][row]
+    best = int(np.argmax(probs))
+    ax.plot(hist[:, 1], hist[:, 0], color="tab:blue", lw=1.5, label="ego history")
+    ax.plot(fut[mask, 1], fut[mask, 0], color="black", lw=1.5, ls="--", label="observed future")
+    ax.plot(mu[best, :, 1], mu[best, :, 0], color="tab:green", lw=1.5,
+            label=f"predicted (mode {best}, p = {probs[best]:.2f})")
+    ends = np.concatenate([hist[:, 1], fut[mask, 1], mu[best, :, 1]])
+    ax.set_xlim(min(ends.min(), -CAR_LENGTH_M) - 3, max(ends.max(), CAR_LENGTH_M) + 3)
+
+
+# ---------------------------------------------------------------------------- threshold ablation
+
+def radius_ft(result: dict) -> float | None:
+    """The graph distance threshold (ft) of a result: its `radius_ft` option, else the model's default.
+
+    None when the model has no such option. The default comes from the registered class, so a
+    plain `bench run --models bat` counts as its default threshold (25 ft).
+    """
+    options = result.get("model_options") or {}
+    if "radius_ft" in options:
+        value = options["radius_ft"]
+    else:
+        from benchmark import registry
+        value = getattr(registry.model(result["model"]), "option_defaults", {}).get("radius_ft")
+        if value is None:
+            return None
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise BenchError(f"result {label(result)}: radius_ft = {value!r} is not a number") from None
+
+
+def threshold_results(results: list[dict], model: str = "bat") -> dict[float, dict]:
+    """{radius_ft: result} of `model`'s runs that differ only in radius_ft; BenchError otherwise."""
+    runs = [r for r in results if r["model"] == model]
+    by_radius: dict[float, dict] = {}
+    for r in runs:
+        radius = radius_ft(r)
+        if radius in by_radius:
+            raise BenchError(f"threshold plot: two {model} results with radius_ft = {radius:g} "
+                             f"({label(by_radius[radius])}, seed {by_radius[radius]['seed']}; "
+                             f"{label(r)}, seed {r['seed']}); pass one per threshold")
+        by_radius[radius] = r
+    if len(by_radius) < 2:
+        found = ", ".join(f"{k:g}" for k in sorted(by_radius)) or "none"
+        raise BenchError(f"threshold plot needs {model} results for at least two radius_ft values "
+                         f"(e.g. --set {model}.radius_ft=0, 25, 50); found: {found}")
+    others = {_other_settings(r) for r in by_radius.values()}
+    if len(others) > 1:
+        raise BenchError(f"threshold plot: the {model} results differ in more than radius_ft: {sorted(others)}")
+    return dict(sorted(by_radius.items()))
+
+
+def _other_settings(result: dict) -> str:
+    options = {k: v for k, v in (result.get("model_options") or {}).items() if k != "radius_ft"}
+    return f"options {options}, train {result['train_fraction']:g}, seed {result['seed']}"
+
+
+def plot_threshold(results: list[dict], out: Path, model: str = "bat", split: str = "overall") -> list[Path]:
+    """Grouped bars: `model`'s RMSE (m) per horizon for each graph threshold radius_ft, 95 % CI bars."""
+    runs = threshold_results(results, model)
+    dataset, protocol_name, profile = _one_group(list(runs.values()), "threshold plot")
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    width = 0.8 / len(runs)
+    for i, (radius, result) in enumerate(runs.items()):
+        horizons = np.asarray(result["horizons_s"], float)
+        rmse, low, high = _rmse_and_band(result, split)
+        centre = np.arange(len(horizons)) + (i - (len(runs) - 1) / 2) * width
+        ax.bar(centre, rmse, width, yerr=np.stack([rmse - low, high - rmse]), capsize=2,
+               label=f"r = {radius:g} ft ({radius * 0.3048:.1f} m)")
+    ax.set_xticks(np.arange(len(horizons)), [f"{h:g}" for h in horizons])
+    ax.set(xlabel="prediction horizon (s)", ylabel="RMSE (m)",
+           title=f"{model}: graph distance threshold ablation ({split} test set)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(title="threshold (error bars: 95 % bootstrap CI)", fontsize=8)
+    caption = (f"{_context(dataset, protocol_name)}, profile {profile}; split {split}; "
+               f"{_rmse_rule(result)} {_other_settings(result)}.")
+    return _save(fig, out, caption)
+
+
+# ---------------------------------------------------------------------------- sample choice
+
+def pick_sample(arrays: dict, rule: str = "lane-change", min_neighbors: int = 3) -> int:
+    """First sample (lowest row) of the rule's subsets with >= `min_neighbors` neighbours and a full future.
+
+    rule: 'lane-change' (merge, left or right subset), 'keep' or 'any'. BenchError if none fits.
+    """
+    if rule not in PICK_RULES:
+        raise BenchError(f"unknown sample rule '{rule}'; valid rules: {', '.join(PICK_RULES)}")
+    codes = [SUBSET_CODES[name] for name in PICK_RULES[rule]]
+    fits = (np.isin(arrays["subset"], codes)
+            & (np.asarray(arrays["nbr_mask"]).sum(1) >= min_neighbors)
+            & np.asarray(arrays["fut_mask"]).all(1))
+    if not fits.any():
+        raise BenchError(f"no sample fits rule '{rule}' with >= {min_neighbors} neighbours and a full future")
+    return int(np.argmax(fits))
