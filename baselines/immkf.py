@@ -57,7 +57,8 @@ excluded) under option ``fit_objective``:
   mixture NLL but a point forecast worse than constant velocity at every horizon, which is why
   it is not the default.
 - ``both``: the sum of the two, a compromise that keeps most of the mixture NLL; its search is
-  slower to settle (on sim-us101 it needed max_evals ~900 to beat constant velocity at 1 s).
+  slower to settle (on sim-us101 its 1 s point error was above constant velocity's at
+  max_evals=300 and below it at 900).
 
 The fitted values are predictive, not physical, noise levels: the objective only sees forecasts.
 ``fit_report`` keeps the minimised loss and both validation NLLs.

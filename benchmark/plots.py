@@ -48,7 +48,8 @@ def _figure_paths(out: Path) -> tuple[Path, Path]:
 
 def _save(fig, out: Path, caption: str) -> list[Path]:
     """Put the wrapped caption under the axes, write PNG (150 dpi) and PDF, close the figure."""
-    fig.text(0.01, 0.01, textwrap.fill(caption, 150), fontsize=7, ha="left", va="bottom", wrap=True)
+    chars_per_line = int(fig.get_figwidth() * 17)      # ~17 characters per inch at 7 pt
+    fig.text(0.01, 0.01, textwrap.fill(caption, chars_per_line), fontsize=7, ha="left", va="bottom")
     fig.tight_layout(rect=(0, 0.08, 1, 1))
     paths = _figure_paths(out)
     paths[0].parent.mkdir(parents=True, exist_ok=True)
@@ -109,6 +110,11 @@ def _road_axes(ax, lateral_extent_m: float):
     ax.set_xlabel("longitudinal y (m, driving direction →)")
     ax.set_ylabel("lateral x (m, right of driver ↓)")
     _draw_lanes(ax, lateral_extent_m)
+
+
+def _legend_below(ax):
+    """One-row legend under the x label, so no part of the road is hidden."""
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=5, fontsize=8, frameon=False)
 
 
 def _step_label(step: int, dt_s: float) -> str:
@@ -172,7 +178,7 @@ def _grid(arrays: dict, row: int, steps: list[int], cells: int = 300):
     mu, sigma = arrays["mu"][row][:, steps], arrays["sigma"][row][:, steps]
     pts = np.concatenate([(mu - 3 * sigma).reshape(-1, 2), (mu + 3 * sigma).reshape(-1, 2),
                           arrays["hist"][row], arrays["fut"][row][arrays["fut_mask"][row]]])
-    lat = max(np.abs(pts[:, 0]).max() + 1.0, 1.5 * LANE_WIDTH_M)
+    lat = max(np.abs(pts[:, 0]).max() + 1.0, 2 * LANE_WIDTH_M)
     lon = np.linspace(pts[:, 1].min() - 2.0, pts[:, 1].max() + 2.0, cells)
     return np.linspace(-lat, lat, cells // 3), lon
 
@@ -206,7 +212,7 @@ def plot_mixture_heatmap(arrays: dict, sample: int, out: Path, protocol_name: st
     _draw_paths(ax, arrays, row, mu, probs, steps, dt_s)
     ax.set_title(f"Predicted Gaussian mixture of sample {row} at "
                  f"{', '.join(_step_label(s, dt_s) for s in steps)}")
-    ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
+    _legend_below(ax)
     caption = (f"{_context(dataset, protocol_name)}; model {model or 'not given'}; sample {row} "
                f"(ids {_ids(arrays, row)}); K = {len(probs)} modes, probabilities "
                f"{', '.join(f'{p:.2f}' for p in probs)}; {LANE_NOTE}.")
@@ -217,7 +223,7 @@ def _draw_paths(ax, arrays, row, mu, probs, steps, dt_s):
     hist, fut, mask = arrays["hist"][row], arrays["fut"][row], arrays["fut_mask"][row]
     best = int(np.argmax(probs))
     ax.plot(hist[:, 1], hist[:, 0], color="tab:blue", lw=2, label="history (3 s)")
-    ax.plot(fut[mask, 1], fut[mask, 0], color="white", lw=2, ls="--", label="observed future")
+    ax.plot(fut[mask, 1], fut[mask, 0], color="tab:green", lw=2, ls="--", label="observed future")
     ax.plot(mu[best, :, 1], mu[best, :, 0], color="tab:cyan", lw=1.5,
             label=f"most probable mode {best} (p = {probs[best]:.2f}) mean")
     ax.scatter(mu[best, steps, 1], mu[best, steps, 0], color="tab:cyan", s=18, zorder=3)
@@ -250,13 +256,12 @@ def plot_attention_scene(arrays: dict, sample: int, out: Path, protocol_name: st
     norm = Normalize(0.0, max(float(weights.max(initial=0.0)), 1e-12))
     _draw_cars(ax, positions, weights, norm)
     _draw_scene_paths(ax, arrays, row, mu, probs)
-    lateral = max(np.abs(positions[:, 0]).max(initial=0.0) + CAR_WIDTH_M, 1.5 * LANE_WIDTH_M)
+    lateral = max(np.abs(positions[:, 0]).max(initial=0.0) + CAR_WIDTH_M, 2 * LANE_WIDTH_M)
     _road_axes(ax, lateral)
-    ax.set_aspect("equal", adjustable="datalim")
     mappable = plt.cm.ScalarMappable(norm=norm, cmap="Reds")
     fig.colorbar(mappable, ax=ax, label="attention weight", pad=0.01, fraction=0.03)
     ax.set_title(f"Scene of sample {row}: {len(weights)} neighbours shaded by attention weight")
-    ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
+    _legend_below(ax)
     caption = (f"{_context(dataset, protocol_name)}; model {model or 'not given'}; sample {row} "
                f"(ids {_ids(arrays, row)}); boxes {CAR_LENGTH_M} x {CAR_WIDTH_M} m centred on each "
                f"neighbour's stored position at t (vehicle sizes not stored); {LANE_NOTE}.")
@@ -269,7 +274,7 @@ def _draw_cars(ax, positions, weights, norm):
     for (x, y), w in zip(positions, weights):
         ax.add_patch(Rectangle((y - CAR_LENGTH_M / 2, x - CAR_WIDTH_M / 2), CAR_LENGTH_M, CAR_WIDTH_M,
                                facecolor=cmap(norm(w)), edgecolor="black", lw=0.8, zorder=2))
-        ax.annotate(f"{w:.2f}", (y, x), ha="center", va="center", fontsize=7, zorder=4)
+        ax.annotate(f"{w:.2f}", (y, x + CAR_WIDTH_M / 2 + 0.2), ha="center", va="top", fontsize=7, zorder=4)
     ax.add_patch(Rectangle((-CAR_LENGTH_M / 2, -CAR_WIDTH_M / 2), CAR_LENGTH_M, CAR_WIDTH_M,
                            facecolor="tab:blue", edgecolor="black", lw=0.8, zorder=2, label="ego at t"))
 
@@ -330,7 +335,8 @@ def threshold_results(results: list[dict], model: str = "bat") -> dict[float, di
 
 def _other_settings(result: dict) -> str:
     options = {k: v for k, v in (result.get("model_options") or {}).items() if k != "radius_ft"}
-    return f"options {options}, train {result['train_fraction']:g}, seed {result['seed']}"
+    shown = ", ".join(f"{k}={v}" for k, v in sorted(options.items())) or "none"
+    return f"other model options: {shown}; training fraction {result['train_fraction']:.0%}; seed {result['seed']}"
 
 
 def plot_threshold(results: list[dict], out: Path, model: str = "bat", split: str = "overall") -> list[Path]:
