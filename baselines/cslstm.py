@@ -140,8 +140,9 @@ def maneuver_modes(num_lat: int, num_lon: int) -> Tensor:
 class SocialEncoderDecoder(nn.Module):
     """The CS-LSTM / S-LSTM network: forward(inputs) -> NetOutput with K = 1 or num_lat*num_lon."""
 
-    def __init__(self, protocol: Protocol, sizes: dict, pooling: str, maneuvers: bool):
+    def __init__(self, protocol: Protocol, sizes: dict, pooling: str, maneuvers: bool, length_unit_m: float = 1.0):
         super().__init__()
+        self.unit = float(length_unit_m)
         self.lanes, self.cells = protocol.grid_lanes, protocol.grid_cells
         if protocol.num_neighbors != self.lanes * self.cells:
             raise BenchError(f"social pooling needs a lane grid; the protocol has {protocol.num_neighbors}"
@@ -176,6 +177,14 @@ class SocialEncoderDecoder(nn.Module):
         in training mode only the true maneuver's mode (K = 1, teacher forcing as in the
         reference), which the trainer's default loss scores exactly like that mode of eval mode.
         """
+        scaled = dict(inputs, hist=inputs["hist"] / self.unit, nbrs=inputs["nbrs"] / self.unit)
+        return self._in_metres(self._forward_scaled(scaled))
+
+    def _in_metres(self, out: NetOutput) -> NetOutput:
+        out.mu, out.sigma = out.mu * self.unit, out.sigma * self.unit
+        return out
+
+    def _forward_scaled(self, inputs: dict) -> NetOutput:
         context = self.encode(inputs)
         if not self.maneuvers:
             mu, sigma, rho = gaussian_head(self.decoder(context)[:, None])
@@ -211,17 +220,22 @@ class SocialEncoderDecoder(nn.Module):
 class SocialLSTMPredictor(TorchPredictor):
     """Shared predictor of the social-pooling LSTM baselines; subclasses pick pooling/maneuvers.
 
-    Options: hidden_scale (float, default 1) multiplies every published layer size.
+    Options: hidden_scale (float, default 1) multiplies every published layer size;
+    length_unit_m (float, default 10) is the unit in which positions enter and leave the network.
+    The reference feeds raw feet; a 10 m unit only rescales the first and last linear layers (the
+    function class is the same) but conditions the decoder so that short CPU trainings converge:
+    with raw metres the quick profile's decoder saturated at ~48 m for every later step.
     """
 
-    option_defaults: ClassVar[dict] = {"hidden_scale": 1.0}
+    option_defaults: ClassVar[dict] = {"hidden_scale": 1.0, "length_unit_m": 10.0}
     tiny_options: ClassVar[dict] = dict(TorchPredictor.tiny_options, hidden_scale="0.25")
     pooling: str = "conv"
     maneuvers: bool = False
 
     def build_network(self) -> nn.Module:
         sizes = scaled_sizes(float(self.option("hidden_scale")))
-        return SocialEncoderDecoder(self.context.protocol, sizes, self.pooling, self.maneuvers)
+        return SocialEncoderDecoder(self.context.protocol, sizes, self.pooling, self.maneuvers,
+                                    float(self.option("length_unit_m")))
 
     def hyperparameters(self) -> dict:
         return dict(PAPER_SCHEDULE if self.context.profile == "paper" else QUICK_SCHEDULE)

@@ -117,6 +117,50 @@ def cmd_reproduce(args):
         print(path)
 
 
+def cmd_plot(args):
+    from benchmark import plots
+    from benchmark.leaderboard import group_basename, group_results
+    from benchmark.predictions import load_predictions
+    from benchmark.results import load_results
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    if args.kind in ("rmse", "threshold"):
+        runs = Path(args.runs)
+        results = load_results(runs) if runs.is_dir() else []
+        if not results:
+            raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+        for key, group in group_results(results).items():
+            if args.kind == "rmse":
+                written += plots.plot_rmse(group, out / f"rmse__{group_basename(key)}", split=args.split)
+            else:
+                written += plots.plot_threshold(group, out / f"threshold__{group_basename(key)}", split=args.split)
+    else:
+        if not args.result:
+            raise BenchError(f"bench plot {args.kind}: needs --result RESULT.json")
+        path = Path(args.result)
+        try:
+            result = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise BenchError(f"{path}: not a readable result file ({exc})") from None
+        preds = path.parent / result.get("predictions", "")
+        if not result.get("predictions") or not preds.is_dir():
+            raise BenchError(f"{preds}: no stored predictions next to {path.name}")
+        arrays = load_predictions(preds)
+        sample = args.sample if args.sample is not None else plots.pick_sample(arrays, args.rule)
+        stem = out / f"{args.kind}__{path.stem}__sample{sample}"
+        proto = result["protocol"]
+        if args.kind == "heatmap":
+            written += plots.plot_mixture_heatmap(arrays, sample, stem, proto["name"], dataset=result["dataset"],
+                                                  model=result["model"], dt_s=proto["downsample"] / proto["rate_hz"])
+        else:
+            written += plots.plot_attention_scene(arrays, sample, stem, proto["name"], dataset=result["dataset"],
+                                                  model=result["model"])
+    for p in written:
+        print(p)
+
+
 def cmd_perf(args):
     from benchmark.perf import run_perf
 
@@ -136,6 +180,17 @@ def cmd_data(args):
         minutes = DEFAULT_MINUTES if args.minutes is None else args.minutes
         meta = simulate(Path(args.out), minutes=minutes, seed=args.seed, progress=not args.no_progress)
         print(f"simulated {minutes:g} min (seed {args.seed}, SUMO {meta.get('sumo_version', '?')}) into {args.out}")
+    elif args.data_cmd == "export":
+        from benchmark.data.ngsim_mat import export_cslstm_mat
+        from benchmark.protocol import with_overrides
+
+        adapter = registry.dataset(args.dataset)
+        sets = parse_sets(args.set)
+        options = {k: v for k, v in sets.items() if k in getattr(adapter, "option_names", ())}
+        protocol = with_overrides(registry.protocol(args.protocol), {k: v for k, v in sets.items() if k not in options})
+        data = adapter.load(args.data_dir, options, progress=not args.no_progress)
+        for path in export_cslstm_mat(data, protocol, Path(args.out)):
+            print(path)
     elif args.data_cmd == "stats":
         from benchmark.data.stats import dataset_stats, format_stats
         adapter = registry.dataset(args.dataset)
@@ -197,6 +252,16 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=cmd_reproduce)
 
+    pl = sub.add_parser("plot", help="figures: rmse | heatmap | attention | threshold (PNG and PDF)")
+    pl.add_argument("kind", choices=("rmse", "heatmap", "attention", "threshold"))
+    pl.add_argument("--runs", default="runs", help="results directory (rmse, threshold)")
+    pl.add_argument("--result", help="one result JSON with stored predictions (heatmap, attention)")
+    pl.add_argument("--sample", type=int, help="test sample index (default: picked by --rule)")
+    pl.add_argument("--rule", default="lane-change", help="sample choice: lane-change | keep | any")
+    pl.add_argument("--split", default="overall", help="overall | keep | merge | left | right")
+    pl.add_argument("--out", default="plots")
+    pl.set_defaults(func=cmd_plot)
+
     pf = sub.add_parser("perf", help="performance figures, one per line")
     pf.add_argument("--json", action="store_true")
     pf.add_argument("--rows", type=int, default=1_000_000, help="raw rows of the generated indexing input")
@@ -210,6 +275,14 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--minutes", type=float, default=None)
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--no-progress", action="store_true")
+    ex = dsub.add_parser("export", help="write the windowed data in another tool's format")
+    ex.add_argument("--dataset", default=DEFAULT_DATASET)
+    ex.add_argument("--data-dir")
+    ex.add_argument("--format", choices=("cslstm-mat",), required=True)
+    ex.add_argument("--protocol", default="deo2018")
+    ex.add_argument("--set", action="append", metavar="KEY=VALUE")
+    ex.add_argument("--out", required=True)
+    ex.add_argument("--no-progress", action="store_true")
     st = dsub.add_parser("stats", help="dataset report")
     st.add_argument("--dataset", default=DEFAULT_DATASET)
     st.add_argument("--data-dir")

@@ -27,7 +27,7 @@ from matplotlib.patches import Rectangle  # noqa: E402
 
 from benchmark.errors import BenchError  # noqa: E402
 from benchmark.leaderboard import group_results, label  # noqa: E402
-from benchmark.protocol import SUBSETS  # noqa: E402
+from benchmark.protocol import FT, SUBSETS  # noqa: E402
 
 LANE_WIDTH_M = 3.7
 CAR_LENGTH_M, CAR_WIDTH_M = 4.5, 1.8
@@ -83,7 +83,8 @@ def _floats(values) -> np.ndarray:
 def _rmse_and_band(result: dict, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(rmse, ci low, ci high) in metres per horizon of one result's split."""
     if split not in result["splits"]:
-        raise BenchError(f"result {label(result)} has no split '{split}'; splits: {', '.join(result['splits'])}")
+        raise BenchError(f"result {label(result)} has no split '{split}'; "
+                         f"splits: {', '.join(result['splits'])}")
     s = result["splits"][split]
     low, high = s["rmse_ci95"]
     return _floats(s["rmse_m"]), _floats(low), _floats(high)
@@ -130,13 +131,16 @@ def plot_rmse(results: list[dict], out: Path, split: str = "overall") -> list[Pa
     the path stem, `.png` and `.pdf` are written. Returns the two paths.
     """
     dataset, protocol_name, profile = _one_group(results, "RMSE plot")
+    several_seeds = len({r["seed"] for r in results}) > 1
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for result in sorted(results, key=label):
+    for result in sorted(results, key=lambda r: (label(r), r["seed"])):
         horizons = np.asarray(result["horizons_s"], float)
         rmse, low, high = _rmse_and_band(result, split)
-        line, = ax.plot(horizons, rmse, marker="o", label=label(result))
+        name = f"{label(result)}, seed {result['seed']}" if several_seeds else label(result)
+        line, = ax.plot(horizons, rmse, marker="o", label=name)
         ax.fill_between(horizons, low, high, color=line.get_color(), alpha=0.2, lw=0)
-    ax.set(xlabel="prediction horizon (s)", ylabel="RMSE (m)", title=f"RMSE against horizon ({split} test set)")
+    ax.set(xlabel="prediction horizon (s)", ylabel="RMSE (m)",
+           title=f"RMSE against horizon ({split} test set)")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     ax.legend(title="model (band: 95 % bootstrap CI)", fontsize=8)
@@ -214,7 +218,7 @@ def plot_mixture_heatmap(arrays: dict, sample: int, out: Path, protocol_name: st
                  f"{', '.join(_step_label(s, dt_s) for s in steps)}")
     _legend_below(ax)
     caption = (f"{_context(dataset, protocol_name)}; model {model or 'not given'}; sample {row} "
-               f"(ids {_ids(arrays, row)}); K = {len(probs)} modes, probabilities "
+               f"(ids {_ids(arrays, row)}); K = {len(probs)}, mode probabilities "
                f"{', '.join(f'{p:.2f}' for p in probs)}; {LANE_NOTE}.")
     return _save(fig, out, caption)
 
@@ -222,7 +226,7 @@ def plot_mixture_heatmap(arrays: dict, sample: int, out: Path, protocol_name: st
 def _draw_paths(ax, arrays, row, mu, probs, steps, dt_s):
     hist, fut, mask = arrays["hist"][row], arrays["fut"][row], arrays["fut_mask"][row]
     best = int(np.argmax(probs))
-    ax.plot(hist[:, 1], hist[:, 0], color="tab:blue", lw=2, label="history (3 s)")
+    ax.plot(hist[:, 1], hist[:, 0], color="tab:blue", lw=2, label=f"history ({(len(hist) - 1) * dt_s:g} s)")
     ax.plot(fut[mask, 1], fut[mask, 0], color="tab:green", lw=2, ls="--", label="observed future")
     ax.plot(mu[best, :, 1], mu[best, :, 0], color="tab:cyan", lw=1.5,
             label=f"most probable mode {best} (p = {probs[best]:.2f}) mean")
@@ -249,7 +253,8 @@ def plot_attention_scene(arrays: dict, sample: int, out: Path, protocol_name: st
                          "priority-aware module (bat, bat-cartesian, bat-nobehavior, bat-nointeraction) do")
     row = _sample_row(arrays, sample)
     present = np.asarray(arrays["nbr_mask"][row], bool)
-    positions, weights = np.asarray(arrays["nbr_pos"][row])[present], np.asarray(arrays["attention"][row])[present]
+    positions = np.asarray(arrays["nbr_pos"][row])[present]             # (M, 2) x lateral, y longitudinal
+    weights = np.asarray(arrays["attention"][row])[present]             # (M,)
     mu, probs = np.asarray(arrays["mu"][row], float), np.asarray(arrays["probs"][row], float)
 
     fig, ax = plt.subplots(figsize=(11, 4))
@@ -264,7 +269,8 @@ def plot_attention_scene(arrays: dict, sample: int, out: Path, protocol_name: st
     _legend_below(ax)
     caption = (f"{_context(dataset, protocol_name)}; model {model or 'not given'}; sample {row} "
                f"(ids {_ids(arrays, row)}); boxes {CAR_LENGTH_M} x {CAR_WIDTH_M} m centred on each "
-               f"neighbour's stored position at t (vehicle sizes not stored); {LANE_NOTE}.")
+               f"neighbour's stored position at t (vehicle sizes not stored); axes not to the same scale; "
+               f"{LANE_NOTE}.")
     return _save(fig, out, caption)
 
 
@@ -315,6 +321,8 @@ def radius_ft(result: dict) -> float | None:
 def threshold_results(results: list[dict], model: str = "bat") -> dict[float, dict]:
     """{radius_ft: result} of `model`'s runs that differ only in radius_ft; BenchError otherwise."""
     runs = [r for r in results if r["model"] == model]
+    if runs:
+        _one_group(runs, "threshold plot")
     by_radius: dict[float, dict] = {}
     for r in runs:
         radius = radius_ft(r)
@@ -329,20 +337,22 @@ def threshold_results(results: list[dict], model: str = "bat") -> dict[float, di
                          f"(e.g. --set {model}.radius_ft=0, 25, 50); found: {found}")
     others = {_other_settings(r) for r in by_radius.values()}
     if len(others) > 1:
-        raise BenchError(f"threshold plot: the {model} results differ in more than radius_ft: {sorted(others)}")
+        raise BenchError(f"threshold plot: the {model} results differ in more than radius_ft: "
+                         f"{' | '.join(sorted(others))}")
     return dict(sorted(by_radius.items()))
 
 
 def _other_settings(result: dict) -> str:
     options = {k: v for k, v in (result.get("model_options") or {}).items() if k != "radius_ft"}
     shown = ", ".join(f"{k}={v}" for k, v in sorted(options.items())) or "none"
-    return f"other model options: {shown}; training fraction {result['train_fraction']:.0%}; seed {result['seed']}"
+    return (f"other model options: {shown}; training fraction {result['train_fraction']:.0%}; "
+            f"seed {result['seed']}")
 
 
 def plot_threshold(results: list[dict], out: Path, model: str = "bat", split: str = "overall") -> list[Path]:
     """Grouped bars: `model`'s RMSE (m) per horizon for each graph threshold radius_ft, 95 % CI bars."""
     runs = threshold_results(results, model)
-    dataset, protocol_name, profile = _one_group(list(runs.values()), "threshold plot")
+    dataset, protocol_name, profile = next(iter(group_results(list(runs.values()))))
     fig, ax = plt.subplots(figsize=(7, 4.5))
     width = 0.8 / len(runs)
     for i, (radius, result) in enumerate(runs.items()):
@@ -350,7 +360,7 @@ def plot_threshold(results: list[dict], out: Path, model: str = "bat", split: st
         rmse, low, high = _rmse_and_band(result, split)
         centre = np.arange(len(horizons)) + (i - (len(runs) - 1) / 2) * width
         ax.bar(centre, rmse, width, yerr=np.stack([rmse - low, high - rmse]), capsize=2,
-               label=f"r = {radius:g} ft ({radius * 0.3048:.1f} m)")
+               label=f"r = {radius:g} ft ({radius * FT:.1f} m)")
     ax.set_xticks(np.arange(len(horizons)), [f"{h:g}" for h in horizons])
     ax.set(xlabel="prediction horizon (s)", ylabel="RMSE (m)",
            title=f"{model}: graph distance threshold ablation ({split} test set)")
@@ -371,9 +381,11 @@ def pick_sample(arrays: dict, rule: str = "lane-change", min_neighbors: int = 3)
     if rule not in PICK_RULES:
         raise BenchError(f"unknown sample rule '{rule}'; valid rules: {', '.join(PICK_RULES)}")
     codes = [SUBSET_CODES[name] for name in PICK_RULES[rule]]
-    fits = (np.isin(arrays["subset"], codes)
-            & (np.asarray(arrays["nbr_mask"]).sum(1) >= min_neighbors)
+    in_subsets = np.isin(arrays["subset"], codes)
+    fits = (in_subsets & (np.asarray(arrays["nbr_mask"]).sum(1) >= min_neighbors)
             & np.asarray(arrays["fut_mask"]).all(1))
     if not fits.any():
-        raise BenchError(f"no sample fits rule '{rule}' with >= {min_neighbors} neighbours and a full future")
+        raise BenchError(f"no sample fits rule '{rule}' with >= {min_neighbors} neighbours and a full future "
+                         f"({in_subsets.sum()} of {len(in_subsets)} samples are in "
+                         f"{'/'.join(PICK_RULES[rule])})")
     return int(np.argmax(fits))

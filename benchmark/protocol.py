@@ -3,6 +3,9 @@
 The preset `deo2018` reproduces the CS-LSTM reference pipeline (Deo & Trivedi 2018) for NGSIM,
 with the keep / merge / left / right test subsets of Hasan et al. A protocol is stored in full in
 every result, and its name is printed in every table caption.
+
+`round2024` is the roundabout protocol (rounD has no lanes); its rules are stated in
+benchmark.windowing under "Roundabout rules".
 """
 
 from __future__ import annotations
@@ -38,15 +41,30 @@ class Protocol:
     # split by vehicle id within each recording: id <= round(f1*max) train, <= round(f2*max) val
     split_rule: str = "vehicle-id-fraction"
     split_fractions: tuple = (0.7, 0.8)
-    # neighbour grid: lanes (left, same, right) x longitudinal cells
-    neighbor_layout: str = "lane-grid"
+    # neighbour slots: grid_lanes columns (left, same, right) x grid_cells longitudinal cells.
+    # lane-grid: by lane id and dy (grid_cell_m cells over +-grid_range_m);
+    # nearest-k: the neighbor_k nearest vehicles closer than neighbor_radius_m (Euclidean), column by
+    # lateral band (|dx| <= neighbor_band_m / 2 = same), cell by dy over +-neighbor_radius_m
+    neighbor_layout: str = "lane-grid"     # lane-grid | nearest-k
     grid_lanes: int = 3
     grid_cells: int = 13
     grid_cell_m: float = 15 * FT
     grid_range_m: float = 90 * FT
-    # lateral label: lane change within +-lat_window rows; longitudinal: speed ratio over windows
+    neighbor_radius_m: float = 30.0
+    neighbor_k: int = 39
+    neighbor_band_m: float = 3.5
+    # coordinate frame of every batch: road (the track table's axes) | ego-heading (ego's heading at
+    # t along +y, its right along +x). Heading: direction of the ego's displacement from the latest
+    # row >= heading_frames rows back over which it travelled >= heading_min_travel_m
+    frame: str = "road"
+    heading_frames: int = 2
+    heading_min_travel_m: float = 0.5
+    # lateral label: lane-window (lane change within +-lat_window rows) | heading-change (turn over
+    # rows t .. t + lat_window beyond +-lat_turn_deg: left if counter-clockwise);
+    # longitudinal: speed-ratio (speeds along y) | path-speed-ratio (speeds along the driven path)
     lat_rule: str = "lane-window"
     lat_window: int = 40
+    lat_turn_deg: float = 30.0
     lon_rule: str = "speed-ratio"
     lon_past: int = 30
     lon_future: int = 50
@@ -57,7 +75,8 @@ class Protocol:
     # lanes: every lane >= collapse_from becomes collapse_from, for the named locations
     lane_collapse: dict = field(default_factory=lambda: {"us-101": 6})
     merging_lane: dict = field(default_factory=lambda: {"us-101": 6, "i-80": 7})
-    # maneuver subsets (Hasan et al.): lane of the last row among rows t+2 .. t+51 vs lane at t
+    # maneuver subsets: hasan-last-future-lane (Hasan et al.: lane of the last row among rows
+    # t+2 .. t+51 vs lane at t) | lateral-label (keep / left / right = the lateral label; no merge)
     subset_rule: str = "hasan-last-future-lane"
     subset_first: int = 2
     subset_last: int = 51
@@ -87,6 +106,11 @@ class Protocol:
     def horizons_s(self) -> list:
         return [round((s + 1) * self.dt, 6) for s in self.horizon_steps]
 
+    @property
+    def neighbor_cell_m(self) -> float:
+        """Longitudinal slot size of the nearest-k layout: grid_cells cells span +-neighbor_radius_m."""
+        return 2 * self.neighbor_radius_m / (self.grid_cells - 1)
+
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
 
@@ -100,15 +124,28 @@ PRESETS: dict[str, Protocol] = {
         name="bat2024", description="BAT paper's stated setup (Liao et al. 2024): 3 lateral x 3 longitudinal "
         "maneuvers (brake < 0.8, accelerate > 1.25 speed ratio), t_h 3 s, t_f 5 s",
         accel_ratio=1.25, num_lon=3),
-    "bat2024-round": Protocol(
-        name="bat2024-round", description="BAT paper's rounD setup: as bat2024 with t_h 2 s, t_f 4 s (1-4 s horizons)",
+    "round2024": Protocol(
+        name="round2024", description="BAT paper's rounD setup (t_h 2 s, t_f 4 s, 1-4 s horizons, 3 x 3 "
+        "maneuvers) without lanes: 39 nearest neighbours within 30 m slotted by 3.5 m lateral bands x 5 m "
+        "cells, ego-heading frame, lateral label = heading change over 4 s beyond +-30 deg, "
+        "subsets keep / left / right from it",
         accel_ratio=1.25, num_lon=3, hist_frames=20, fut_frames=40, min_past_rows=20,
-        horizon_steps=(4, 9, 14, 19)),
+        horizon_steps=(4, 9, 14, 19), neighbor_layout="nearest-k", frame="ego-heading",
+        lat_rule="heading-change", lon_rule="path-speed-ratio", subset_rule="lateral-label",
+        lane_collapse={}, merging_lane={}),
     "hasan2021": Protocol(
         name="hasan2021", description="Hasan et al. evaluation (the code BAT's first release was built on): "
         "deo2018 windows and labels, horizon RMSE averaged over each 1 s window",
         horizon="window"),
 }
+PRESETS["from-file"] = Protocol(
+    name="from-file", description="splits, maneuver labels and neighbour grids as given by pre-windowed "
+    "CS-LSTM-layout .mat files (t_h 30, t_f 50, d_s 2 rows; keep/merge/left/right from the files' lanes)",
+    split_rule="from-file", lat_rule="from-file", lon_rule="from-file")
+PRESETS["from-file-stdan"] = PRESETS["from-file"].replace(
+    name="from-file-stdan", description="as from-file, for STDAN / HLTP-layout files (3 longitudinal classes)",
+    num_lon=3)
+
 # The released BAT evaluation, as switches over any preset (see `bench audit`).
 AS_RELEASED = {"mode": "oracle", "error_frame": "polar", "horizon": "window"}
 

@@ -11,16 +11,47 @@ Lane-grid rules (CONVENTIONS section 2, the CS-LSTM `preprocess_data.m`):
   round((dy + range) / cell) (MATLAB round: halves away from zero); when two vehicles fall in one
   cell the one listed last in the reference (the higher vehicle id) wins;
 - a neighbour counts only if it is in the ego's split and has a full history at that frame.
+
+Roundabout rules (rounD has no lanes; preset `round2024`; every rule here is a protocol field):
+- ego-heading frame (`frame = "ego-heading"`): every batch's hist, fut and nbrs are rotated per
+  sample so that the ego's heading at t points along +y and its right along +x (a rotation, no
+  mirror). The heading of a row is the direction of the displacement p[r] - p[j], j the latest row
+  of the same track with j <= r - heading_frames over which the vehicle travelled (path length) at
+  least heading_min_travel_m. A slow or standing vehicle thus keeps the heading it had when it last
+  moved (only its past is used). A vehicle that has not travelled heading_min_travel_m since its
+  track began has no heading (NaN): its samples keep the track table's axes; it stands, so its
+  history and future are ~0 in any frame.
+- nearest-k neighbours (`neighbor_layout = "nearest-k"`): the vehicles of the same recording at the
+  same frame closer than neighbor_radius_m (Euclidean, in the plane), eligible as for the grid
+  (same split, full history; filtered BEFORE selection, so an unusable vehicle hides no other),
+  the neighbor_k nearest of them. How grid-based models see them: each is put in one of the 39
+  grid slots from its offset (dx, dy) in the batch frame: column left if dx < -band/2, same if
+  |dx| <= band/2, right if dx > band/2 (band = neighbor_band_m, a lane width); cell
+  round((dy + radius) / cell) with cell = 2 * radius / (grid_cells - 1), so the 13 cells span
+  +-radius as the grid's span +-grid_range_m; flat slot = column * grid_cells + cell. When two
+  vehicles fall in one slot the nearer wins (ties: the lower vehicle id); the other is dropped. A
+  vehicle right beside the ego may occupy slot 19 (the ego's own cell in the lane grid).
+- lateral label (`lat_rule = "heading-change"`): the ego's turn from row t to row
+  min(last, t + lat_window), summed from the row-to-row heading changes (each wrapped to
+  [-pi, pi), undefined headings add nothing, so turns beyond 180 degrees count): left (1) if more
+  than +lat_turn_deg (counter-clockwise), right (2) if less than -lat_turn_deg, else keep (0).
+  At a roundabout driven counter-clockwise, circulating reads as left, entering / exiting as right.
+- longitudinal label (`lon_rule = "path-speed-ratio"`): the speed-ratio rule with speeds taken
+  along the driven path (path length per row) instead of along y.
+- maneuver subsets (`subset_rule = "lateral-label"`): keep / left / right = the lateral label
+  (same rule and window); no sample is 'merge'.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from benchmark.contracts import Batch, SampleSet
 from benchmark.data.base import TrackData
+from benchmark.errors import BenchError
 from benchmark.protocol import Protocol
 
 SPLITS = ("train", "val", "test")
@@ -56,7 +87,9 @@ class TrackArrays:
 class SampleIndex:
     """Per sample (S samples). row (S,) int64 pointer into TrackArrays; split (S,) int8;
     lat, lon (S,) int8 0-based labels; subset (S,) int8 (keep, merge, left, right);
-    nbr_rows (S, G) int64 row pointer of each grid neighbour at t, or -1."""
+    nbr_rows (S, G) int64 row pointer of each grid neighbour at t, or -1;
+    heading (S,) float64 the ego's heading at t, radians counter-clockwise from the track table's +x,
+    NaN if undefined; empty unless the protocol's frame is "ego-heading"."""
 
     row: np.ndarray
     split: np.ndarray
@@ -64,6 +97,7 @@ class SampleIndex:
     lon: np.ndarray
     subset: np.ndarray
     nbr_rows: np.ndarray
+    heading: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def track_bounds(recording: np.ndarray, vehicle: np.ndarray):
@@ -126,14 +160,16 @@ def lateral_labels(rows, tr: TrackArrays, protocol: Protocol) -> np.ndarray:
     return np.where(right, 2, np.where(left, 1, 0)).astype(np.int8)
 
 
-def longitudinal_labels(rows, tr: TrackArrays, protocol: Protocol) -> np.ndarray:
+def longitudinal_labels(rows, tr: TrackArrays, protocol: Protocol, along=None) -> np.ndarray:
     """0 normal, 1 brake, 2 accelerate (only if accel_ratio > 0), from vFut / vHist, (S,) int8.
 
-    Division follows IEEE semantics like the reference: 0/0 is NaN (normal), x/0 is +-inf.
+    Speeds are differences of `along` (R,) metres per row: y by default, the path length under
+    lon_rule "path-speed-ratio". Division follows IEEE semantics like the reference: 0/0 is NaN
+    (normal), x/0 is +-inf.
     """
     ub = np.minimum(tr.end[rows], rows + protocol.lon_future)
     lb = np.maximum(tr.start[rows], rows - protocol.lon_past)
-    y = tr.pos[:, 1]
+    y = tr.pos[:, 1] if along is None else along
     edge = (ub == rows) | (lb == rows)
     with np.errstate(divide="ignore", invalid="ignore"):
         v_hist = (y[rows] - y[lb]) / (rows - lb)
@@ -160,6 +196,75 @@ def maneuver_subsets(rows, tr: TrackArrays, locations: np.ndarray, protocol: Pro
     left = enough & (future_lane < lane)
     right = enough & (future_lane > lane)
     return np.select([left & in_merging_lane, left, right], [1, 2, 3], 0).astype(np.int8)
+
+
+def path_length(tr: TrackArrays) -> np.ndarray:
+    """(R,) metres driven since the track's first row (sum of the row-to-row displacements)."""
+    step = np.r_[0.0, np.hypot(*np.diff(tr.pos, axis=0).T)]
+    travelled = np.cumsum(np.where(tr.start == np.arange(len(step)), 0.0, step))
+    return travelled - travelled[tr.start]
+
+
+def row_headings(tr: TrackArrays, travelled: np.ndarray, protocol: Protocol) -> np.ndarray:
+    """(R,) heading of every row, radians counter-clockwise from +x, NaN if undefined.
+
+    Direction of p[r] - p[j], j the latest row of the track with j <= r - heading_frames and
+    travelled[r] - travelled[j] >= heading_min_travel_m (see the module's roundabout rules).
+    """
+    rows = np.arange(len(travelled))
+    need = protocol.heading_min_travel_m
+    track = np.cumsum(tr.start == rows) - 1
+    # one increasing key over all tracks: the latest row travelled `need` back is one searchsorted
+    key = track * (travelled.max() + need + 1.0) + travelled
+    back = np.searchsorted(key, key - need + 1e-9, side="right") - 1
+    back = np.minimum(back, rows - protocol.heading_frames)
+    safe = np.maximum(back, 0)
+    known = (back >= tr.start) & (travelled - travelled[safe] >= need - 1e-9)
+    d = tr.pos - tr.pos[safe]
+    return np.where(known, np.arctan2(d[:, 1], d[:, 0]), np.nan)
+
+
+def wrap_angle(angle):
+    """Angles wrapped to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def cumulative_turn(tr: TrackArrays, heading: np.ndarray) -> np.ndarray:
+    """(R,) radians turned since the track's first row, counter-clockwise positive.
+
+    Sums the wrapped row-to-row heading changes, so a turn beyond 180 degrees keeps its sign;
+    a change touching an undefined (NaN) heading counts as 0.
+    """
+    change = np.nan_to_num(wrap_angle(np.diff(heading)), nan=0.0)
+    enters_new_track = tr.start[1:] == np.arange(1, len(heading))
+    turned = np.cumsum(np.r_[0.0, np.where(enters_new_track, 0.0, change)])
+    return turned - turned[tr.start]
+
+
+def turn_labels(rows, tr: TrackArrays, turned: np.ndarray, protocol: Protocol) -> np.ndarray:
+    """0 keep, 1 left, 2 right from the turn over rows t .. min(last, t + lat_window), (S,) int8."""
+    ahead = np.minimum(tr.end[rows], rows + protocol.lat_window)
+    turn = turned[ahead] - turned[rows]
+    limit = np.deg2rad(protocol.lat_turn_deg)
+    return np.where(turn > limit, 1, np.where(turn < -limit, 2, 0)).astype(np.int8)
+
+
+def subsets_from_lateral(lat: np.ndarray) -> np.ndarray:
+    """Subset codes keep 0 / left 2 / right 3 from lateral labels keep 0 / left 1 / right 2."""
+    return np.array([0, 2, 3], np.int8)[lat]
+
+
+def to_heading_frame(offsets: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """Offsets (..., 2) rotated so that `heading` points along +y and its right along +x.
+
+    heading (radians counter-clockwise from +x) broadcasts against offsets[..., 0]; where it is
+    NaN the offsets are returned unchanged (float64).
+    """
+    unknown = np.isnan(heading)
+    cos = np.where(unknown, 0.0, np.cos(np.where(unknown, 0.0, heading)))
+    sin = np.where(unknown, 1.0, np.sin(np.where(unknown, 0.0, heading)))
+    x, y = offsets[..., 0], offsets[..., 1]
+    return np.stack([x * sin - y * cos, x * cos + y * sin], -1)
 
 
 def sample_rows(tr: TrackArrays, protocol: Protocol) -> np.ndarray:
@@ -241,33 +346,138 @@ def neighbour_grid(rows, tr: TrackArrays, protocol: Protocol, search=None) -> np
     return grid
 
 
+def usable_neighbour(cand, ego, tr: TrackArrays, protocol: Protocol) -> np.ndarray:
+    """True where row `cand` is in the split of row `ego` and has a full history (broadcasts)."""
+    return (tr.split[cand] == tr.split[ego]) & (cand - tr.start[cand] >= protocol.hist_frames)
+
+
 def eligible_neighbours(grid, rows, tr: TrackArrays, protocol: Protocol) -> np.ndarray:
     """Blank out neighbours from another split or without a full history at t."""
     present = grid >= 0
     safe = np.where(present, grid, 0)
-    ok = present & (tr.split[safe] == tr.split[rows][:, None])
-    ok &= safe - tr.start[safe] >= protocol.hist_frames
+    ok = present & usable_neighbour(safe, rows[:, None], tr, protocol)
     return np.where(ok, grid, -1)
+
+
+def first_of_groups(*keys) -> np.ndarray:
+    """Boolean mask of the first element of each run of equal `keys` tuples (arrays already sorted)."""
+    change = np.zeros(len(keys[0]), bool)
+    change[:1] = True
+    for k in keys:
+        change[1:] |= k[1:] != k[:-1]
+    return change
+
+
+def nearest_neighbours(rows, tr: TrackArrays, heading: np.ndarray, protocol: Protocol) -> np.ndarray:
+    """(S, G) row pointer of the nearest-k neighbour in each slot at the sample's frame, or -1.
+
+    heading (S,) radians of the egos (used when the frame is "ego-heading"); rules in the module
+    docstring. Vehicles of any lane count; the search reuses the lane-grid one with one lane.
+    """
+    radius = protocol.neighbor_radius_m
+    one_lane = dataclasses.replace(tr, lane=np.zeros_like(tr.lane))
+    search = _NeighbourSearch(one_lane, protocol.replace(grid_range_m=radius))
+    grid = np.full((len(rows), protocol.num_neighbors), -1, np.int64)
+    ego_of_row = np.empty(len(tr.frame), np.int64)
+    for chunk_start in range(0, len(rows), _CHUNK):
+        chunk = np.arange(chunk_start, min(chunk_start + _CHUNK, len(rows)))
+        ego_of_row[rows[chunk]] = chunk
+        ego_row, cand = search.candidates(rows[chunk], 0)
+        ego = ego_of_row[ego_row]
+        offset = tr.pos[cand] - tr.pos[ego_row]
+        dist = np.hypot(offset[:, 0], offset[:, 1])
+        keep = (cand != ego_row) & (dist < radius) & usable_neighbour(cand, ego_row, tr, protocol)
+        ego, cand, offset, dist = ego[keep], cand[keep], offset[keep], dist[keep]
+        # the neighbor_k nearest per ego (ties: lower vehicle id)
+        order = np.lexsort((tr.vehicle[cand], dist, ego))
+        ego, cand, offset, dist = ego[order], cand[order], offset[order], dist[order]
+        first = np.flatnonzero(first_of_groups(ego))
+        rank = np.arange(len(ego)) - np.repeat(first, np.diff(np.r_[first, len(ego)]))
+        near = rank < protocol.neighbor_k
+        ego, cand, offset = ego[near], cand[near], offset[near]
+        if protocol.frame == "ego-heading":
+            offset = to_heading_frame(offset, heading[ego])
+        slot = neighbour_slots(offset, protocol)
+        # still sorted by (ego, distance, id): a stable sort by (ego, slot) keeps the nearest first
+        order = np.lexsort((slot, ego))
+        ego, slot, cand = ego[order], slot[order], cand[order]
+        win = first_of_groups(ego, slot)
+        grid[ego[win], slot[win]] = cand[win]
+    return grid
+
+
+def neighbour_slots(offset: np.ndarray, protocol: Protocol) -> np.ndarray:
+    """Grid slot (N,) int64 of nearest-k offsets (N, 2) = (dx lateral, dy longitudinal) metres."""
+    half_band, radius = protocol.neighbor_band_m / 2, protocol.neighbor_radius_m
+    column = np.where(offset[:, 0] < -half_band, 0, np.where(offset[:, 0] > half_band, 2, 1))
+    cell = matlab_round(np.round((offset[:, 1] + radius) / protocol.neighbor_cell_m, 6)).astype(np.int64)
+    return column * protocol.grid_cells + cell
+
+
+LAYOUTS, FRAMES = ("lane-grid", "nearest-k"), ("road", "ego-heading")
+LAT_RULES, LON_RULES = ("lane-window", "heading-change"), ("speed-ratio", "path-speed-ratio")
+SUBSET_RULES = ("hasan-last-future-lane", "lateral-label")
+
+
+def check_rules(protocol: Protocol) -> None:
+    """BenchError naming the first protocol rule this windowing does not implement."""
+    for name, valid in (("neighbor_layout", LAYOUTS), ("frame", FRAMES), ("lat_rule", LAT_RULES),
+                        ("lon_rule", LON_RULES), ("subset_rule", SUBSET_RULES)):
+        if getattr(protocol, name) not in valid:
+            raise BenchError(f"protocol {protocol.name}: {name} '{getattr(protocol, name)}' is not one of "
+                             f"{', '.join(valid)}")
+    if protocol.neighbor_layout == "nearest-k":
+        if not 0 < protocol.neighbor_k <= protocol.num_neighbors:
+            raise BenchError(f"protocol {protocol.name}: neighbor_k {protocol.neighbor_k} must be in "
+                             f"1..{protocol.num_neighbors} (the grid's slots)")
+        if protocol.neighbor_radius_m <= 0 or protocol.neighbor_band_m <= 0 or protocol.grid_cells < 2:
+            raise BenchError(f"protocol {protocol.name}: neighbor_radius_m, neighbor_band_m must be > 0 "
+                             "and grid_cells >= 2")
+    if protocol.heading_frames < 1 or protocol.heading_min_travel_m <= 0:
+        raise BenchError(f"protocol {protocol.name}: heading_frames must be >= 1 and "
+                         "heading_min_travel_m > 0")
 
 
 def build_index(data: TrackData, protocol: Protocol, progress: bool = False):
     """(TrackArrays, SampleIndex) for every sample of every split."""
     from tqdm import tqdm
 
+    check_rules(protocol)
     steps = tqdm(total=4, desc="indexing", disable=not progress)
     tr = build_track_arrays(data, protocol)
     rows = sample_rows(tr, protocol)
+    travelled = path_length(tr)
+    needs_heading = protocol.frame == "ego-heading" or protocol.lat_rule == "heading-change"
+    heading = row_headings(tr, travelled, protocol) if needs_heading else None
     steps.update()
-    locations = np.array([data.location_of(r) for r in np.unique(tr.recording)], dtype=object)
-    lat, lon = lateral_labels(rows, tr, protocol), longitudinal_labels(rows, tr, protocol)
-    subset = maneuver_subsets(rows, tr, locations, protocol)
+    lat, lon, subset = maneuver_labels(data, rows, tr, travelled, heading, protocol)
     steps.update()
-    grid = neighbour_grid(rows, tr, protocol)
+    sample_heading = heading[rows] if heading is not None else np.full(len(rows), np.nan)
+    if protocol.neighbor_layout == "nearest-k":
+        grid = nearest_neighbours(rows, tr, sample_heading, protocol)
+    else:
+        grid = neighbour_grid(rows, tr, protocol)
     steps.update()
     grid = eligible_neighbours(grid, rows, tr, protocol)
     steps.update()
     steps.close()
-    return tr, SampleIndex(rows, tr.split[rows], lat, lon, subset, grid)
+    if protocol.frame != "ego-heading":
+        sample_heading = np.zeros(0)
+    return tr, SampleIndex(rows, tr.split[rows], lat, lon, subset, grid, sample_heading)
+
+
+def maneuver_labels(data: TrackData, rows, tr: TrackArrays, travelled, heading, protocol: Protocol):
+    """(lat, lon, subset) (S,) int8 each, by the protocol's lat_rule, lon_rule and subset_rule."""
+    if protocol.lat_rule == "heading-change":
+        lat = turn_labels(rows, tr, cumulative_turn(tr, heading), protocol)
+    else:
+        lat = lateral_labels(rows, tr, protocol)
+    along = travelled if protocol.lon_rule == "path-speed-ratio" else None
+    lon = longitudinal_labels(rows, tr, protocol, along)
+    if protocol.subset_rule == "lateral-label":
+        return lat, lon, subsets_from_lateral(lat)
+    locations = np.array([data.location_of(r) for r in np.unique(tr.recording)], dtype=object)
+    return lat, lon, maneuver_subsets(rows, tr, locations, protocol)
 
 
 class WindowedSplit(SampleSet):
@@ -302,9 +512,21 @@ class WindowedSplit(SampleSet):
         nbrs = np.zeros(nbr.shape + (len(self.hist_offsets), 2), np.float32)
         b, g = np.nonzero(nbr_mask)
         nbrs[b, g] = tr.pos[nbr[b, g][:, None] + self.hist_offsets] - ref[b][:, None]
+        if self.protocol.frame == "ego-heading":
+            hist, fut, nbrs = self.rotated(s, hist, fut, nbrs)
         ids = np.stack([tr.recording[rows], tr.vehicle[rows], tr.frame[rows]], 1)
         return Batch(hist.astype(np.float32), fut.astype(np.float32), fut_mask, nbrs, nbr_mask,
                      ix.lat[s].astype(np.int64), ix.lon[s].astype(np.int64), ix.subset[s], ids, idx)
+
+    def rotated(self, samples, hist, fut, nbrs):
+        """hist (B, H, 2), fut (B, T, 2), nbrs (B, G, H, 2) in each ego's heading frame at t."""
+        heading = self.index.heading
+        if len(heading) != len(self.index.row):
+            raise BenchError(f"protocol {self.protocol.name} asks for the ego-heading frame, but this sample "
+                             "index has no headings (it was not built by benchmark.windowing.build_index)")
+        h = np.asarray(heading[samples])
+        return (to_heading_frame(hist, h[:, None]), to_heading_frame(fut, h[:, None]),
+                to_heading_frame(nbrs, h[:, None, None]).astype(np.float32))
 
 
 def split_sets(tracks: TrackArrays, index: SampleIndex, protocol: Protocol) -> dict:

@@ -3,8 +3,6 @@ social grid layout, maneuver modes from the protocol, and the throughput figures
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
@@ -44,19 +42,15 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-def slow_traffic(n: int, seed: int) -> ArraySampleSet:
-    """Synthetic samples with every position scaled by 0.1 (stop-and-go speeds 0.5..3 m/s).
-
-    The LSTM decoder must learn large output weights to reach metre-scale targets; on this range
-    the small networks fit within a few dozen steps."""
-    b = synthetic_batch(n, PROTOCOL, seed=seed)
-    return ArraySampleSet(dataclasses.replace(b, hist=0.1 * b.hist, fut=0.1 * b.fut, nbrs=0.1 * b.nbrs))
+def traffic(n: int, seed: int) -> ArraySampleSet:
+    """Synthetic samples at highway speeds (5..30 m/s): the networks see them in 10 m units."""
+    return ArraySampleSet(synthetic_batch(n, PROTOCOL, seed=seed))
 
 
 @pytest.mark.parametrize("cls", MODELS)
 def test_overfits_64_samples(cls):
-    data = slow_traffic(64, seed=1)
-    model = make(cls, hidden_scale=0.25, lr=2e-2, batch_size=64, epochs=75, pretrain_epochs=60)
+    data = traffic(64, seed=1)
+    model = make(cls, hidden_scale=0.25, lr=1e-2, batch_size=64, epochs=75, pretrain_epochs=60)
     torch.manual_seed(model.context.seed)            # the initial network that fit() builds
     model.network = model.build_network()
     start = {phase: model.evaluate_loss(data, phase, 64) for phase in ("mse", "nll")}

@@ -231,11 +231,20 @@ def test_round_trip_through_the_runner(exported, ngsim_dir, tmp_path):
     raw = run(RunConfig(models=["cv"], dataset="ngsim", data_dir=str(ngsim_dir), out=tmp_path / "raw",
                         progress=False, n_boot=10))[0]
     mat = run(RunConfig(models=["cv"], dataset="ngsim-mat", data_dir=str(out), out=tmp_path / "mat",
-                        sets=dict(FROM_FILE_SETS), progress=False, n_boot=10))[0]
+                        protocol="from-file", progress=False, n_boot=10))[0]
     assert mat["samples"] == raw["samples"] == {"train": 495, "val": 136, "test": 286, "train_used": 495}
-    assert "split_rule=from-file" in mat["protocol"]["name"]
+    assert mat["protocol"]["name"] == "from-file"
     for group in ("overall", "keep", "merge", "left", "right"):
         assert mat["splits"][group]["n"] == raw["splits"][group]["n"], group
         np.testing.assert_allclose(mat["splits"][group]["rmse_m"], raw["splits"][group]["rmse_m"],
                                    atol=1e-4, err_msg=group)
     assert max(raw["splits"]["overall"]["rmse_m"]) > 0.01        # the lane changes make real errors
+
+
+def test_export_cli_writes_the_three_files(ngsim_dir, tmp_path, capsys):
+    from benchmark.cli import main
+
+    out = tmp_path / "cli-export"
+    assert main(["data", "export", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--format", "cslstm-mat",
+                 "--out", str(out), "--no-progress"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["TestSet.mat", "TrainSet.mat", "ValSet.mat"]

@@ -45,8 +45,9 @@ def make_arrays(n=4):
     fut_mask = np.ones((n, T), bool)
     fut_mask[3, 15:] = False
     nbr_mask = np.zeros((n, G), bool)
-    for row, cells in enumerate([[cell(0, 2), cell(1, 3), cell(2, -2)], [cell(0, 1), cell(2, 1)],
-                                 [cell(0, -3), cell(1, 4), cell(2, 2)], [cell(0, 0), cell(1, -4), cell(2, 5)]]):
+    present = [[cell(0, 2), cell(1, 3), cell(2, -2)], [cell(0, 1), cell(2, 1)],
+               [cell(0, -3), cell(1, 4), cell(2, 2)], [cell(0, 0), cell(1, -4), cell(2, 5)]]
+    for row, cells in enumerate(present[:n]):
         nbr_mask[row, cells] = True
     lane = np.arange(G) // 13 - 1
     nbr_pos = np.stack([lane * 3.7, (np.arange(G) % 13 - 6) * 4.572], 1)[None].repeat(n, 0)
@@ -80,8 +81,8 @@ def test_mixture_density_matches_scipy():
     points = rng.normal(0, 3, (50, 2))
     got = plots.mixture_density(mu, sigma, rho, probs, points)
     for s in range(3):
-        expected = sum(probs[k] * multivariate_normal(mu[k, s], covariance(sigma[k, s], rho[k, s])).pdf(points)
-                       for k in range(2))
+        expected = sum(p * multivariate_normal(mu[k, s], covariance(sigma[k, s], rho[k, s])).pdf(points)
+                       for k, p in enumerate(probs))
         np.testing.assert_allclose(got[s], expected, rtol=1e-10)
 
 
@@ -126,6 +127,9 @@ def test_plot_threshold_needs_two_thresholds(tmp_path):
     with pytest.raises(BenchError, match="two bat results with radius_ft = 0"):
         plots.plot_threshold([make_result("bat", {"radius_ft": "0"}),
                               make_result("bat", {"radius_ft": 0}, seed=1)], tmp_path / "t")
+    with pytest.raises(BenchError, match="differ in more than radius_ft"):
+        plots.plot_threshold([make_result("bat", {"radius_ft": "0"}),
+                              make_result("bat", {"radius_ft": "50"}, seed=1)], tmp_path / "t")
 
 
 def test_pick_sample_takes_first_lane_change_with_neighbours_and_full_future():

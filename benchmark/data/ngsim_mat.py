@@ -206,6 +206,7 @@ class _Rows:
 
 
 def concatenate_tracks(splits: list[MatSplit], layout: Layout) -> _Rows:
+    """Every split's track cells as one row table (feet -> metres), each cell one track."""
     parts = {name: [] for name in ("split", "recording", "vehicle", "frame", "x", "y", "lane")}
     for code, split in enumerate(splits):
         for ds, veh, cell in sorted(split.cells, key=lambda c: (c[0], c[1])):
@@ -234,8 +235,9 @@ def concatenate_tracks(splits: list[MatSplit], layout: Layout) -> _Rows:
         raise BadInput(splits[code].path, f"tracks{{{ds},{veh}}}: frames not strictly increasing")
     starts = np.flatnonzero(new_track)
     lengths = np.diff(np.r_[starts, len(frame)])
-    return _Rows(cat["split"], cat["recording"], cat["vehicle"], frame,
-                 np.stack([cat["x"], cat["y"]], 1) * FT, _integers(cat["lane"], "tracks", "lanes"),
+    lane = _integers(cat["lane"], splits[0].path.parent, "track lanes")
+    pos = np.stack([cat["x"], cat["y"]], 1) * FT
+    return _Rows(cat["split"], cat["recording"], cat["vehicle"], frame, pos, lane,
                  np.repeat(starts, lengths), np.repeat(starts + lengths - 1, lengths))
 
 
@@ -288,13 +290,13 @@ def _check_labels(labels, count, path, what, field):
                          f"has {count} classes (1..{count} in the file); set {field} to match the file")
 
 
-def grid_rows(grid_ids, sample_rows_, rows: _Rows, lookup: _RowLookup, hist_frames: int) -> np.ndarray:
+def grid_rows(grid_ids, egos, rows: _Rows, lookup: _RowLookup, hist_frames: int) -> np.ndarray:
     """(N, G) row of each grid vehicle at the sample's frame in the sample's split, or -1 when it
     is absent there or has fewer than `hist_frames` rows before that frame."""
     out = np.full(grid_ids.shape, -1, np.int64)
     for lo in range(0, len(grid_ids), _LOOKUP_CHUNK):
         ids = grid_ids[lo:lo + _LOOKUP_CHUNK]
-        ego = sample_rows_[lo:lo + _LOOKUP_CHUNK, None]
+        ego = egos[lo:lo + _LOOKUP_CHUNK, None]
         found = lookup.find(rows.split[ego], rows.recording[ego], ids, rows.frame[ego])
         enough = (found >= 0) & (found - rows.start[np.maximum(found, 0)] >= hist_frames)
         out[lo:lo + _LOOKUP_CHUNK] = np.where(enough, found, -1)
@@ -311,14 +313,15 @@ def fill_track_lanes(lane: np.ndarray, start: np.ndarray, end: np.ndarray, known
     return np.where(source >= 0, lane[np.maximum(source, 0)], 0)
 
 
-def check_protocol(protocol: Protocol, rows: _Rows, sample_rows_: np.ndarray):
+def check_protocol(protocol: Protocol, rows: _Rows, egos: np.ndarray):
+    """BenchError unless the protocol takes splits and labels from the file and fits its windows."""
     not_from_file = [f"{name}={getattr(protocol, name)}" for name in FROM_FILE_RULES
                      if getattr(protocol, name) != "from-file"]
     if not_from_file:
         raise BenchError("ngsim-mat files bring their own splits and maneuver labels, but protocol "
                          f"'{protocol.name}' derives them ({', '.join(not_from_file)}); run with "
                          "--protocol from-file")
-    past = sample_rows_ - rows.start[sample_rows_]
+    past = egos - rows.start[egos]
     if past.size and past.min() < protocol.hist_frames:
         raise BenchError(f"protocol '{protocol.name}' needs {protocol.hist_frames} rows of history; "
                          f"some samples of these files have only {past.min()}")
