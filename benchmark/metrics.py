@@ -6,6 +6,8 @@ across batches and subsets; ratios (RMSE, mean NLL) are taken only at the end.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 LOG_2PI = np.log(2 * np.pi)
@@ -140,8 +142,15 @@ def bootstrap_rmse(sq, mask, steps, rule: str, n_boot: int = 200, seed: int = 0,
     for b in range(n_boot):
         weights = np.bincount(rng.integers(0, n, n), minlength=n).astype(np.float64)
         draws[b] = at_horizons(rmse_from_sums(weights @ sq0, weights @ mask), steps, rule)
+    return _interval(draws, level)
+
+
+def _interval(draws, level):
+    """Percentile interval per column; NaN (no warning) where a column has no finite draw."""
     alpha = (1 - level) / 2
-    return np.nanquantile(draws, alpha, axis=0), np.nanquantile(draws, 1 - alpha, axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)        # all-NaN columns: empty horizons
+        return np.nanquantile(draws, alpha, axis=0), np.nanquantile(draws, 1 - alpha, axis=0)
 
 
 def paired_bootstrap_diff(sq_a, sq_b, mask, steps, rule: str, n_boot: int = 1000, seed: int = 0,
@@ -162,5 +171,4 @@ def paired_bootstrap_diff(sq_a, sq_b, mask, steps, rule: str, n_boot: int = 1000
     for b in range(n_boot):
         w = np.bincount(rng.integers(0, n, n), minlength=n).astype(np.float64)
         draws[b] = rmse(w, sq_a) - rmse(w, sq_b)
-    alpha = (1 - level) / 2
-    return diff, np.nanquantile(draws, alpha, axis=0), np.nanquantile(draws, 1 - alpha, axis=0)
+    return (diff, *_interval(draws, level))

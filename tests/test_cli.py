@@ -48,7 +48,7 @@ def test_rerun_reuses_finished_results(ngsim_dir, tmp_path, capsys):
     (["run", "--models", "nope", "--dataset", "ngsim"], "unknown model 'nope'; valid models:"),
     (["run", "--models", "cv", "--dataset", "nope"], "unknown dataset 'nope'; valid datasets:"),
     (["run", "--models", "cv", "--dataset", "ngsim", "--protocol", "nope"],
-     "unknown protocol 'nope'; valid protocols: bat2024, deo2018, hasan2021, round2024"),
+     "unknown protocol 'nope'; valid protocols: bat2024, deo2018, from-file"),
     (["run", "--models", "cv", "--dataset", "ngsim", "--set", "bogus=1"],
      "--set bogus: not a protocol field"),
 ])
