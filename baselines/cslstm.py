@@ -25,7 +25,7 @@ from torch.nn import functional as F
 
 from benchmark.errors import BenchError
 from benchmark.protocol import Protocol
-from benchmark.training import NetOutput, TorchPredictor, gaussian_head
+from benchmark.training import QUICK_SCHEDULE, NetOutput, TorchPredictor, gaussian_head
 
 PUBLISHED_SIZES = {"input_embedding": 32, "encoder": 64, "dynamics_embedding": 32, "decoder": 128,
                    "soc_conv": 64, "conv_3x1": 16}
@@ -33,9 +33,6 @@ LEAK = 0.1  # LeakyReLU slope of the reference
 
 PAPER_SCHEDULE = {"lr": 1e-3, "batch_size": 128, "pretrain_epochs": 5, "epochs": 8, "grad_clip": 10.0,
                   "scheduler": None, "max_train_batches": None, "max_val_batches": None}
-# quick: the same recipe capped at 4 x 120 batches (~1 pass over 60k samples, ~1 min on one CPU core)
-QUICK_SCHEDULE = {**PAPER_SCHEDULE, "pretrain_epochs": 2, "epochs": 4, "max_train_batches": 120,
-                  "max_val_batches": 20}
 
 
 def scaled_sizes(scale: float) -> dict:

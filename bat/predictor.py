@@ -16,7 +16,14 @@ from torch import Tensor
 
 from bat.model import BATConfig, BATNetwork
 from benchmark.errors import BenchError
-from benchmark.training import NetOutput, TorchPredictor, maneuver_cross_entropy, masked_mse, masked_nll
+from benchmark.training import (
+    QUICK_SCHEDULE,
+    NetOutput,
+    TorchPredictor,
+    maneuver_cross_entropy,
+    masked_mse,
+    masked_nll,
+)
 
 FEET_TO_METRES = 0.3048
 _SIZE_DEFAULTS = {name: getattr(BATConfig, name) for name in BATConfig.size_fields()}
@@ -25,13 +32,8 @@ PAPER_HYPERPARAMETERS = {
     "lr": 1e-3, "batch_size": 256, "pretrain_epochs": 0, "epochs": 12, "grad_clip": 10.0,
     "scheduler": "cosine-warm-restarts", "scheduler_t0": 4, "scheduler_t_mult": 2,
 }
-# 'quick': 2 epochs of at most 50 batches of 256 (25.6k training samples) and 10 validation
-# batches. Measured on one core: ~0.5 s per training batch on the CommonRoad US-101 scenes
-# (3.3 neighbours per sample), ~1.2 s with 12 neighbours per sample (synthetic), so ~1-2 minutes.
-QUICK_HYPERPARAMETERS = {
-    **PAPER_HYPERPARAMETERS, "epochs": 2, "scheduler_t0": 2, "scheduler_t_mult": 1,
-    "max_train_batches": 50, "max_val_batches": 10,
-}
+# 'quick': the budget every neural model shares (benchmark.training.QUICK_SCHEDULE).
+QUICK_HYPERPARAMETERS = QUICK_SCHEDULE
 
 
 class BAT(TorchPredictor):

@@ -54,6 +54,12 @@ TRAINER_DEFAULTS: dict = {
     "max_val_batches": None,
 }
 _INT_OR_NONE = ("max_train_batches", "max_val_batches")
+# The 'quick' profile, shared by every neural model so that they get the same training budget:
+# 2 epochs of MSE warm-up then 2 of the model's own loss, 80 batches of 128 per epoch (320 steps,
+# 41k samples), 20 validation batches. A smoke-test budget that fits the default run into 10
+# minutes on 2 CPU cores; the networks are far from converged (use --profile paper for results).
+QUICK_SCHEDULE: dict = {"lr": 1e-3, "batch_size": 128, "pretrain_epochs": 2, "epochs": 4, "grad_clip": 10.0,
+                        "scheduler": None, "max_train_batches": 80, "max_val_batches": 20}
 
 
 @dataclass
