@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -160,6 +161,8 @@ def run(cfg: RunConfig) -> list[dict]:
 def run_model(cfg, name, protocol, options, train, splits, meta, key, path) -> dict:
     cls = registry.model(name)
     workdir = cache_root() / "checkpoints" / f"{name}-{key}"
+    if cfg.force and workdir.exists():          # --force redoes the training too, not only the scoring
+        shutil.rmtree(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     # the runner has already cut the training split to cfg.train_fraction for every model alike
     ctx = FitContext(protocol=protocol, profile=cfg.profile, device=cfg.device, seed=cfg.seed,

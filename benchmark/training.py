@@ -408,7 +408,8 @@ class TorchPredictor(Predictor):
         blob = torch.load(path, map_location="cpu", weights_only=True)
         if blob.get("fingerprint") != fingerprint:
             raise BenchError(f"{path}: this checkpoint belongs to a different run configuration "
-                             f"(model, hyper-parameters, data, seed); delete it or use another workdir")
+                             f"(model, hyper-parameters, data, seed); delete it, use another workdir, "
+                             "or rerun with --force")
         self.network.load_state_dict(blob["network"])
         optimizer.load_state_dict(blob["optimizer"])
         if scheduler is not None:
