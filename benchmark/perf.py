@@ -24,7 +24,7 @@ def synthetic_tracks(rows: int, seed: int = 0, track_len: int = 400, recordings:
     per_rec = max(1, rows // (recordings * track_len))
     parts = []
     for rec in range(1, recordings + 1):
-        entry = np.sort(rng.integers(0, per_rec * 8, per_rec))
+        entry = np.sort(rng.integers(0, per_rec * 2, per_rec))   # ~15 m gaps per lane, NGSIM-like density
         lane = rng.integers(1, 6, per_rec)
         speed = rng.uniform(5, 25, per_rec)
         step = np.tile(np.arange(track_len), per_rec)
