@@ -135,9 +135,18 @@ def render_group(results: list[dict], fmt: str) -> str:
     dataset = results[0]["dataset"]
     parts = []
 
+    def n_row(split, lead):
+        return lead + [str(n) for n in results[0]["splits"][split]["n"]]
+
     def emit(title, cap, headers, measured, reported, first_value_col, digits=2):
         block = 0 if first_value_col == 2 else None
         rows = _bold_best(measured, first_value_col, lambda v: _fmt(v, digits), block)
+        if block is None:
+            rows.append(n_row("overall", ["N (test samples)"]))
+        else:                                   # an N row closes each subset's block
+            ends = [i for i, r in enumerate(rows) if i + 1 == len(rows) or rows[i + 1][0] != r[0]]
+            for i in reversed(ends):
+                rows.insert(i + 1, n_row(rows[i][0], [rows[i][0], "N (test samples)"]))
         rows += [list(r[:first_value_col]) + [_fmt(v, digits) for v in r[first_value_col:]] for r in reported]
         table = tabulate(rows, headers=headers, tablefmt=tablefmt, disable_numparse=True)
         if fmt == "tex":

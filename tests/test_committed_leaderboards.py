@@ -1,0 +1,31 @@
+"""The committed tables in leaderboards/ are exactly what `bench leaderboard` renders from the
+committed results in leaderboards/runs/ (so nobody edits a table by hand)."""
+
+from pathlib import Path
+
+import pytest
+
+from benchmark.leaderboard import write_leaderboards
+from benchmark.results import load_results
+
+ROOT = Path(__file__).resolve().parent.parent / "leaderboards"
+
+
+@pytest.mark.skipif(not (ROOT / "runs").is_dir(), reason="no committed results")
+def test_committed_tables_rerender_byte_for_byte(tmp_path):
+    results = load_results(ROOT / "runs")
+    assert results, "leaderboards/runs holds no results"
+    written = write_leaderboards(results, tmp_path)
+    assert written
+    for path in written:
+        committed = ROOT / path.name
+        assert committed.exists(), f"{committed.name} is not committed (run `bench leaderboard`)"
+        assert committed.read_bytes() == path.read_bytes(), f"{committed.name} differs from a fresh render"
+
+
+@pytest.mark.skipif(not (ROOT / "runs").is_dir(), reason="no committed results")
+def test_committed_results_cover_every_registered_model():
+    from benchmark import registry
+
+    sim = {r["model"] for r in load_results(ROOT / "runs") if r["dataset"] == "sim-us101" and r["profile"] == "quick"}
+    assert sim == set(registry.names("model"))
