@@ -45,6 +45,7 @@ from benchmark.errors import BenchError
 FT = 0.3048
 DEFAULT_RADIUS_M = 25 * FT    # the paper's r = 25 ft
 EIGEN_TIE_RTOL = 1e-9         # eigenvalues within this relative gap of the largest count as tied
+MIN_EDGE_M = 0.01             # length of an edge between two nodes recorded at the same point
 CLOSENESS_MODES = ("local", "component")
 MEASURES = ("degree", "closeness", "eigenvector")
 FEATURE_NAMES = MEASURES + tuple(f"ble_{m}" for m in MEASURES) + tuple(f"bie_{m}" for m in MEASURES)
@@ -68,16 +69,12 @@ def adjacency(pos: np.ndarray, present: np.ndarray, radius_m: float) -> tuple[np
 
     pos (S, H, N, 2) metres, present (S, H, N) bool, radius_m >= 0 ->
     dist (S, H, N, N) float64 metres (0 on rows/columns of absent nodes), edges (S, H, N, N) bool,
-    symmetric, no self loops. Raises BenchError if two present nodes coincide within an edge
-    (a zero-weight edge has no closeness).
+    symmetric, no self loops. Two present nodes recorded at the same point (a data error, or a
+    duplicated vehicle) are MIN_EDGE_M apart on their edge, so that closeness stays defined.
     """
     pos = _check_nodes(pos, present)
     _check_radius(radius_m)
-    dist, edges = _distances_and_edges(pos, present, radius_m)
-    hit = _first_zero_length_edge(dist, edges)
-    if hit is not None:
-        raise _coincidence_error(*hit)
-    return dist, edges
+    return _distances_and_edges(pos, present, radius_m)
 
 
 def _distances_and_edges(pos, present, radius_m):
@@ -87,7 +84,7 @@ def _distances_and_edges(pos, present, radius_m):
     dist = np.where(pair, np.hypot(offset[..., 0], offset[..., 1]), 0.0)
     off_diagonal = ~np.eye(pos.shape[2], dtype=bool)
     edges = pair & off_diagonal & (dist <= radius_m) & (radius_m > 0)
-    return dist, edges
+    return np.where(edges, np.maximum(dist, MIN_EDGE_M), dist), edges
 
 
 def degree_centrality(edges: np.ndarray, present: np.ndarray) -> np.ndarray:
@@ -174,10 +171,6 @@ def behaviour_features(pos: np.ndarray, present: np.ndarray, radius_m: float = D
     for frames, nodes in _groups_by_count(flat_present):
         group_pos = np.take_along_axis(flat_pos[frames], nodes[:, :, None], axis=1)[None]   # (1, f, m, 2)
         dist, edges = _distances_and_edges(group_pos, np.ones(group_pos.shape[:3], bool), radius_m)
-        hit = _first_zero_length_edge(dist, edges)
-        if hit is not None:
-            _, f, i, j = hit
-            raise _coincidence_error(*divmod(frames[f], H), nodes[f, i], nodes[f, j])
         per_frame[frames[:, None], nodes] = _present_node_measures(dist, edges, closeness)
     measures = per_frame.reshape(S, H, N, len(MEASURES))            # 0 where absent, from the scatter
     measures[..., 0] = np.where(present, np.cumsum(measures[..., 0], axis=1), 0.0)   # eq. 11
@@ -214,17 +207,6 @@ def _check_nodes(pos, present) -> np.ndarray:
 def _check_radius(radius_m):
     if not (np.isfinite(radius_m) and radius_m >= 0):
         raise BenchError(f"graph radius must be a finite number of metres >= 0, got {radius_m}")
-
-
-def _first_zero_length_edge(dist, edges):
-    """Index (s, t, i, j) of the first edge between coincident nodes, or None."""
-    coincident = edges & (dist == 0)
-    return tuple(int(k) for k in np.argwhere(coincident)[0]) if coincident.any() else None
-
-
-def _coincidence_error(sample, frame, i, j) -> BenchError:
-    return BenchError(f"present nodes {i} and {j} coincide in sample {sample}, frame {frame}: "
-                      "a zero-length edge has no closeness")
 
 
 def _groups_by_count(mask, min_count=2):

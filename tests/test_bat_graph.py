@@ -277,14 +277,18 @@ def test_batch_nodes_puts_the_ego_first():
     assert present[:, :, 0].all() and (present[:, 7, 1:] == batch.nbr_mask).all()
 
 
-def test_coincident_present_nodes_are_reported_where_they_are():
-    pos, present = random_nodes(seed=8)
-    pos[1, 2, 5], present[1, 2, 5] = pos[1, 2, 0], True
-    message = "present nodes 0 and 5 coincide in sample 1, frame 2"
-    with pytest.raises(BenchError, match=message):
-        behaviour_features(pos, present)
-    with pytest.raises(BenchError, match=message):
-        adjacency(pos, present, R)
+def test_coincident_present_nodes_are_one_centimetre_apart():
+    # two nodes recorded at the same point (a data error) get an edge of MIN_EDGE_M, not a crash:
+    # nodes 0 and 1 coincide, node 2 is 3 m away: closeness of node 2 = (|N| - 1) / sum d with
+    # N = {2, 0, 1} (N includes the node itself, bat.graph's local reading) = 2 / (3 + 3)
+    pos = np.zeros((1, 4, 3, 2))
+    pos[:, :, 2, 0] = 3.0
+    present = np.ones((1, 4, 3), bool)
+    dist, edges = adjacency(pos, present, R)
+    assert edges[0, 0, 0, 1] and dist[0, 0, 0, 1] == pytest.approx(0.01)
+    features = behaviour_features(pos, present, R)
+    assert np.isfinite(features).all()
+    assert features[0, 0, 2, 1] == pytest.approx(2 / 6.0)
 
 
 @pytest.mark.parametrize("case", ["shape", "dtype", "nan", "radius", "short", "mode"])
