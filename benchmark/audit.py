@@ -51,7 +51,8 @@ def rescore(arrays: dict, protocol: Protocol) -> SampleScores:
     for start in range(0, n, CHUNK):
         rows = slice(start, min(n, start + CHUNK))
         parts.append(score_arrays(as_prediction(arrays, rows), arrays["fut"][rows], arrays["fut_mask"][rows],
-                                  arrays["lat"][rows], arrays["lon"][rows], arrays["subset"][rows], protocol))
+                                  arrays["lat"][rows], arrays["lon"][rows], arrays["subset"][rows], protocol,
+                                  arrays["ids"][rows]))
     return SampleScores.concatenate(parts)
 
 
@@ -111,7 +112,7 @@ def compare(result_a: dict, result_b: dict, runs_dir: Path, n_boot: int = 1000, 
     protocol = protocol_of(result_a)
     sa, sb = rescore(a, protocol), rescore(b, protocol)
     diff, low, high = metrics.paired_bootstrap_diff(sa.sq, sb.sq, sa.mask, protocol.horizon_steps,
-                                                    protocol.horizon, n_boot, seed)
+                                                    protocol.horizon, n_boot, seed, groups=sa.vehicle)
     return {"a": _label(result_a), "b": _label(result_b), "diff": diff, "low": low, "high": high}
 
 
@@ -142,3 +143,21 @@ def best_vs_rest(results: list[dict], runs_dir: Path, n_boot: int = 1000, seed: 
 
 
 __all__ = ["audit", "compare", "best_vs_rest", "render_audit", "render_comparisons", "preds_dir"]
+
+
+def rescore_file(path: Path, n_boot: int = 200) -> dict:
+    """Recompute the `splits` section of a stored result from its stored predictions (same
+    protocol, current scoring code) and rewrite the file atomically; training is not redone."""
+    import json
+
+    from benchmark.results import git_commit, write_json
+    from benchmark.scoring import summarise
+
+    path = Path(path)
+    result = json.loads(path.read_text())
+    protocol = protocol_of(result)
+    scores = rescore(stored(result, path.parent), protocol)
+    result["splits"] = summarise(scores, protocol, n_boot=n_boot, seed=result["seed"])
+    result["rescored"] = {"git_commit": git_commit(), "n_boot": n_boot}
+    write_json(path, result)
+    return result

@@ -103,6 +103,18 @@ def cmd_audit(args):
             print(path)
 
 
+def cmd_rescore(args):
+    from benchmark.audit import rescore_file
+
+    runs = Path(args.runs)
+    paths = sorted(runs.glob("*.json")) if runs.is_dir() else []
+    if not paths:
+        raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+    for path in paths:
+        rescore_file(path, n_boot=args.bootstrap)
+        print(f"rescored {path}")
+
+
 def cmd_reproduce(args):
     from benchmark.reproduce import reproduce
     from benchmark.runner import RunConfig
@@ -236,6 +248,11 @@ def build_parser() -> argparse.ArgumentParser:
     au.add_argument("--runs", default="runs")
     au.add_argument("--out", help="where to write the tables (default: the runs directory)")
     au.set_defaults(func=cmd_audit)
+
+    rs = sub.add_parser("rescore", help="recompute stored results' scores from their stored predictions")
+    rs.add_argument("--runs", default="runs")
+    rs.add_argument("--bootstrap", type=int, default=200)
+    rs.set_defaults(func=cmd_rescore)
 
     rp = sub.add_parser("reproduce", help="the BAT paper's experiment suites")
     rp.add_argument("suite", help="table1 | table2 | table3 | threshold | fraction")

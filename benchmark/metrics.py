@@ -124,23 +124,38 @@ def at_horizons(per_step, steps, rule: str):
     raise ValueError(f"unknown horizon rule '{rule}'")
 
 
-def bootstrap_rmse(sq, mask, steps, rule: str, n_boot: int = 200, seed: int = 0, level: float = 0.95):
-    """Percentile bootstrap interval of the horizon RMSE, resampling samples. Two arrays (H,).
+def resample_weights(rng, groups):
+    """Per-sample weights of one cluster-bootstrap draw: clusters drawn with replacement, (N,).
 
-    sq, mask (N, T) per-sample squared errors and validity. Same seed, same interval.
+    groups (N,) int cluster of each sample (e.g. its vehicle). Consecutive samples of one vehicle
+    are strongly correlated; resampling single samples would give far too narrow intervals.
+    """
+    _, cluster = np.unique(groups, return_inverse=True)
+    n_clusters = cluster.max() + 1
+    drawn = np.bincount(rng.integers(0, n_clusters, n_clusters), minlength=n_clusters)
+    return drawn[cluster].astype(np.float64)
+
+
+def bootstrap_rmse(sq, mask, steps, rule: str, n_boot: int = 200, seed: int = 0, level: float = 0.95,
+                   groups=None):
+    """Percentile bootstrap interval of the horizon RMSE. Two arrays (H,).
+
+    sq, mask (N, T) per-sample squared errors and validity; groups (N,) cluster labels to resample
+    (default: every sample its own cluster). Same seed, same interval.
     """
     n = len(sq)
     if n == 0:
         nan = np.full(len(steps), np.nan)
         return nan, nan
     rng = np.random.default_rng(seed)
+    groups = np.arange(n) if groups is None else np.asarray(groups)
     if rule == "point":                     # only the horizon columns matter
         sq, mask, steps = sq[:, list(steps)], mask[:, list(steps)], range(len(steps))
     sq0 = np.where(mask, sq, 0.0)
     mask = mask.astype(np.float64)
     draws = np.empty((n_boot, len(steps)))
     for b in range(n_boot):
-        weights = np.bincount(rng.integers(0, n, n), minlength=n).astype(np.float64)
+        weights = resample_weights(rng, groups)
         draws[b] = at_horizons(rmse_from_sums(weights @ sq0, weights @ mask), steps, rule)
     return _interval(draws, level)
 
@@ -154,11 +169,12 @@ def _interval(draws, level):
 
 
 def paired_bootstrap_diff(sq_a, sq_b, mask, steps, rule: str, n_boot: int = 1000, seed: int = 0,
-                          level: float = 0.95):
+                          level: float = 0.95, groups=None):
     """RMSE(a) - RMSE(b) per horizon on the same samples, with a paired percentile interval.
 
-    sq_a, sq_b (N, T) per-sample squared errors of two models on identical samples; mask (N, T).
-    Each resample draws samples (not errors) so both models see the same draw. Returns three (H,).
+    sq_a, sq_b (N, T) per-sample squared errors of two models on identical samples; mask (N, T);
+    groups (N,) clusters to resample (vehicles). Each draw weights both models' samples alike.
+    Returns three (H,).
     """
     def rmse(weights, sq):
         return at_horizons(rmse_from_sums(weights @ np.where(mask, sq, 0.0), weights @ mask), steps, rule)
@@ -167,8 +183,9 @@ def paired_bootstrap_diff(sq_a, sq_b, mask, steps, rule: str, n_boot: int = 1000
     mask = np.asarray(mask, np.float64)
     diff = rmse(np.ones(n), sq_a) - rmse(np.ones(n), sq_b)
     rng = np.random.default_rng(seed)
+    groups = np.arange(n) if groups is None else np.asarray(groups)
     draws = np.empty((n_boot, len(steps)))
     for b in range(n_boot):
-        w = np.bincount(rng.integers(0, n, n), minlength=n).astype(np.float64)
+        w = resample_weights(rng, groups)
         draws[b] = rmse(w, sq_a) - rmse(w, sq_b)
     return (diff, *_interval(draws, level))

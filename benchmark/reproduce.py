@@ -69,8 +69,9 @@ def reproduce(suite: str, base: RunConfig, tables_dir: Path, n_boot: int = 1000)
             path = tables_dir / f"{group_basename(key)}.{fmt}"
             extra = ""
             if comparisons:
-                cap = (f"Paired bootstrap ({n_boot} resamples, seed {base.seed}) of RMSE(a) - RMSE(b) in m on the same "
-                       f"test samples, b = the model with the lowest 5 s RMSE; 95 % interval; * = interval excludes 0.")
+                cap = (f"Paired bootstrap over test vehicles ({n_boot} resamples, seed {base.seed}) of RMSE(a) - "
+                       "RMSE(b) in m on the same test samples, b = the model with the lowest last-horizon RMSE; "
+                       "95 % interval; * = interval excludes 0.")
                 extra += ("\n### Paired differences\n\n" if fmt == "md" else "\n") + render_comparisons(
                     comparisons, horizons, fmt, cap)
             if suite == "table3":

@@ -22,7 +22,8 @@ class SampleScores:
 
     sq (N, T) squared error of the scored mode in the protocol's error frame; nll (N, T) mixture
     NLL in nats (m^-2); mask (N, T); subset (N,); min_ade, min_fde (N,) over all K modes;
-    lat_hit, lon_hit (N,) maneuver classification hits (NaN when the model predicts none).
+    lat_hit, lon_hit (N,) maneuver classification hits (NaN when the model predicts none);
+    vehicle (N,) int64 cluster id of the ego (recording, vehicle), for the cluster bootstrap.
     """
 
     sq: np.ndarray
@@ -33,6 +34,7 @@ class SampleScores:
     min_fde: np.ndarray
     lat_hit: np.ndarray
     lon_hit: np.ndarray
+    vehicle: np.ndarray
 
     @classmethod
     def concatenate(cls, parts):
@@ -40,11 +42,18 @@ class SampleScores:
 
 
 def score_batch(pred: Prediction, batch: Batch, protocol: Protocol) -> SampleScores:
-    return score_arrays(pred, batch.fut, batch.fut_mask, batch.lat, batch.lon, batch.subset, protocol)
+    return score_arrays(pred, batch.fut, batch.fut_mask, batch.lat, batch.lon, batch.subset, protocol, batch.ids)
 
 
-def score_arrays(pred: Prediction, fut, fut_mask, lat, lon, subset, protocol: Protocol) -> SampleScores:
-    """Per-sample scores of `pred` against fut (N, T, 2) / fut_mask (N, T) with labels lat, lon, subset (N,)."""
+def vehicle_key(ids) -> np.ndarray:
+    """(N,) one int64 per (recording, vehicle) from ids (N, 3) = (recording, vehicle_id, frame)."""
+    ids = np.asarray(ids, np.int64)
+    return ids[:, 0] * (1 << 32) + ids[:, 1]
+
+
+def score_arrays(pred: Prediction, fut, fut_mask, lat, lon, subset, protocol: Protocol, ids) -> SampleScores:
+    """Per-sample scores of `pred` against fut (N, T, 2) / fut_mask (N, T) with labels lat, lon,
+    subset (N,) and sample ids (N, 3)."""
     n = len(fut)
     pred.validate(n=n, steps=protocol.fut_len)
     fut, mask = np.asarray(fut, np.float64), np.asarray(fut_mask, bool)
@@ -64,7 +73,7 @@ def score_arrays(pred: Prediction, fut, fut_mask, lat, lon, subset, protocol: Pr
     return SampleScores(
         sq=metrics.frame_errors(chosen, fut, protocol.error_frame), nll=nll, mask=mask,
         subset=np.asarray(subset), min_ade=ade.min(1), min_fde=metrics.final_displacement(mu, fut, mask).min(1),
-        lat_hit=hits(pred.lat_probs, lat), lon_hit=hits(pred.lon_probs, lon))
+        lat_hit=hits(pred.lat_probs, lat), lon_hit=hits(pred.lon_probs, lon), vehicle=vehicle_key(ids))
 
 
 def _clean(values):
@@ -77,14 +86,15 @@ def summarise_group(s: SampleScores, protocol: Protocol, n_boot: int, seed: int)
     nll_sum, _ = metrics.masked_sums(s.nll, s.mask)
     with np.errstate(invalid="ignore", divide="ignore"):
         nll_step = np.where(count > 0, nll_sum / np.maximum(count, 1), np.nan)
-    low, high = metrics.bootstrap_rmse(s.sq, s.mask, steps, rule, n_boot, seed)
+    low, high = metrics.bootstrap_rmse(s.sq, s.mask, steps, rule, n_boot, seed, groups=s.vehicle)
     n = len(s.sq)
     out = {
         "n": [int(count[k]) for k in steps] if rule == "point" else
              [int(count[a + 1:b + 1].min()) for a, b in zip([-1] + list(steps)[:-1], steps)],
         "n_samples": n,
         "rmse_m": _clean(metrics.at_horizons(metrics.rmse_from_sums(sq_sum, count), steps, rule)),
-        "rmse_ci95": [_clean(low), _clean(high)],
+        "rmse_ci95": [_clean(low), _clean(high)],        # cluster bootstrap over vehicles
+        "n_vehicles": int(len(np.unique(s.vehicle))),
         "nll": _clean(metrics.at_horizons(nll_step, steps, rule)),
         "min_ade_m": _clean([s.min_ade.mean() if n else np.nan])[0],
         "min_fde_m": _clean([s.min_fde.mean() if n else np.nan])[0],

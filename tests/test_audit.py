@@ -112,3 +112,12 @@ def test_protocol_round_trips_through_result_json():
 def test_unknown_suite_exits_2(suite, capsys):
     assert main(["reproduce", suite, "--no-progress"]) == 2
     assert "unknown suite 'table9'" in capsys.readouterr().err
+
+
+def test_rescore_rewrites_the_splits_from_stored_predictions(tmp_path, capsys):
+    hand_made(tmp_path)
+    assert main(["rescore", "--runs", str(tmp_path), "--bootstrap", "10"]) == 0
+    result = json.loads((tmp_path / "m.json").read_text())
+    s = np.array([4, 9, 14, 19, 24])
+    np.testing.assert_allclose(result["splits"]["overall"]["rmse_m"], 0.1 * (s + 1), rtol=RTOL)
+    assert result["splits"]["overall"]["n_vehicles"] == 2 and "rescored" in result

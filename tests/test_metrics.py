@@ -123,3 +123,16 @@ def test_scoring_uses_a_models_own_point_forecast_under_predicted_mode():
     assert np.allclose(score_batch(pred, batch, Protocol()).sq, 0.0, atol=1e-9)
     pred.extras.pop("point")
     assert np.allclose(score_batch(pred, batch, Protocol()).sq, 2.0, atol=1e-5)
+
+
+def test_cluster_bootstrap_resamples_vehicles_not_samples():
+    # two vehicles of 500 identical samples each, squared errors 1 and 9: resampling vehicles gives
+    # RMSE 1 (both draws A), sqrt(5) (A and B) or 3 (both B), so the 95 % interval is [1, 3];
+    # resampling samples would give a narrow interval around sqrt(5)
+    sq = np.r_[np.ones(500), np.full(500, 9.0)][:, None].repeat(5, 1)
+    mask = np.ones_like(sq, bool)
+    groups = np.r_[np.zeros(500), np.ones(500)]
+    lo, hi = metrics.bootstrap_rmse(sq, mask, (4,), "point", n_boot=400, seed=0, groups=groups)
+    assert lo[0] == pytest.approx(1.0) and hi[0] == pytest.approx(3.0)
+    lo, hi = metrics.bootstrap_rmse(sq, mask, (4,), "point", n_boot=400, seed=0)
+    assert hi[0] - lo[0] < 0.3
