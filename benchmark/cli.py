@@ -44,6 +44,9 @@ def cmd_run(args):
                     train_fraction=args.train_fraction, n_boot=args.bootstrap, force=args.force)
     results = run(cfg)
     print(render_group(results, "md"))
+    if cfg.profile == "quick":
+        print("note: profile 'quick' gives every neural model the same 320-step smoke-test budget; they are far "
+              "from converged. Compare architectures with --profile paper.")
     print(f"results written under {cfg.out}/")
 
 
