@@ -15,7 +15,7 @@ from tabulate import tabulate
 
 from benchmark import metrics
 from benchmark.errors import BenchError
-from benchmark.predictions import as_prediction, load_predictions, preds_dir
+from benchmark.predictions import as_prediction, load_predictions
 from benchmark.protocol import AS_RELEASED, Protocol
 from benchmark.scoring import SampleScores, score_arrays
 
@@ -85,6 +85,15 @@ def _label(result):
     return f"{result['model']} [{result['variant']}]" if result.get("variant") else result["model"]
 
 
+def captioned_table(rows, heads, fmt: str, caption: str) -> str:
+    """A captioned GitHub-Markdown or booktabs-LaTeX table."""
+    text = tabulate(rows, headers=heads, tablefmt={"md": "github", "tex": "latex_booktabs"}[fmt],
+                    disable_numparse=True)
+    if fmt == "tex":
+        return f"\\begin{{table}}[t]\n\\centering\n\\caption{{{caption}}}\n{text}\n\\end{{table}}\n"
+    return f"{caption}\n\n{text}\n"
+
+
 def _cells(values, signed=False):
     return [f"{v:+.2f}" if signed else f"{v:.2f}" for v in values]
 
@@ -97,11 +106,7 @@ def render_audit(rows: list[dict], horizons: list, fmt: str, caption: str) -> st
             table.append([r["model"], r["switch"]] + ["n/a"] * (2 * len(horizons)))
         else:
             table.append([r["model"], r["switch"]] + _cells(r["rmse"]) + _cells(r["delta"], True))
-    text = tabulate(table, headers=heads, tablefmt={"md": "github", "tex": "latex_booktabs"}[fmt],
-                    disable_numparse=True)
-    if fmt == "tex":
-        return f"\\begin{{table}}[t]\n\\centering\n\\caption{{{caption}}}\n{text}\n\\end{{table}}\n"
-    return f"{caption}\n\n{text}\n"
+    return captioned_table(table, heads, fmt, caption)
 
 
 def compare(result_a: dict, result_b: dict, runs_dir: Path, n_boot: int = 1000, seed: int = 0) -> dict:
@@ -126,11 +131,7 @@ def render_comparisons(comparisons: list[dict], horizons: list, fmt: str, captio
             star = "*" if lo > 0 or hi < 0 else ""
             cells.append(f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]{star}")
         rows.append([c["a"], c["b"]] + cells)
-    text = tabulate(rows, headers=heads, tablefmt={"md": "github", "tex": "latex_booktabs"}[fmt],
-                    disable_numparse=True)
-    if fmt == "tex":
-        return f"\\begin{{table}}[t]\n\\centering\n\\caption{{{caption}}}\n{text}\n\\end{{table}}\n"
-    return f"{caption}\n\n{text}\n"
+    return captioned_table(rows, heads, fmt, caption)
 
 
 def best_vs_rest(results: list[dict], runs_dir: Path, n_boot: int = 1000, seed: int = 0) -> list[dict]:
@@ -140,9 +141,6 @@ def best_vs_rest(results: list[dict], runs_dir: Path, n_boot: int = 1000, seed: 
         return np.inf if v is None else v
     best = min(results, key=last)
     return [compare(r, best, runs_dir, n_boot, seed) for r in results if r is not best]
-
-
-__all__ = ["audit", "compare", "best_vs_rest", "render_audit", "render_comparisons", "preds_dir"]
 
 
 def rescore_file(path: Path, n_boot: int = 200) -> dict:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from benchmark.audit import best_vs_rest, render_comparisons
+from benchmark.audit import best_vs_rest, captioned_table, render_comparisons
 from benchmark.errors import UnknownName
 from benchmark.leaderboard import group_basename, group_results, read_reported, write_leaderboards
 from benchmark.runner import RunConfig, run
@@ -38,20 +38,15 @@ def suite_configs(suite: str, base: RunConfig) -> list[RunConfig]:
 
 
 def reported_ablations(dataset_label: str, fmt: str) -> str:
-    from tabulate import tabulate
-
     rows = [r for r in read_reported("table3") if r["dataset"] == dataset_label]
     if not rows:
         return ""
     heads = ["horizon (s)", "A cartesian", "B no behavior", "C no interaction", "D no priority", "E full"]
     table = [[r["horizon_s"], r["A_cartesian"], r["B_no_behavior"], r["C_no_interaction"], r["D_no_priority"],
               r["E_full"]] for r in rows]
-    text = tabulate(table, headers=heads, tablefmt={"md": "github", "tex": "latex_booktabs"}[fmt],
-                    disable_numparse=True)
     cap = f"Reported by the BAT paper (Table 3, {dataset_label}, RMSE in m, its own conventions; not ranked)."
-    if fmt == "tex":
-        return f"\\begin{{table}}[t]\n\\centering\n\\caption{{{cap}}}\n{text}\n\\end{{table}}\n"
-    return f"### Reported ablations\n\n{cap}\n\n{text}\n"
+    text = captioned_table(table, heads, fmt, cap)
+    return text if fmt == "tex" else f"### Reported ablations\n\n{text}"
 
 
 def reproduce(suite: str, base: RunConfig, tables_dir: Path, n_boot: int = 1000) -> list[Path]:
