@@ -181,9 +181,10 @@ def _tex_bold(table: str) -> str:
 
 
 def group_basename(key) -> str:
+    from benchmark.results import safe_name
+
     dataset, protocol, profile = key
-    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in protocol)
-    return f"{dataset}__{safe}__{profile}"
+    return f"{dataset}__{safe_name(protocol)}__{profile}"
 
 
 def write_leaderboards(results: list[dict], out_dir: Path) -> list[Path]:

@@ -46,7 +46,8 @@ def variant_label(options: dict, train_fraction: float) -> str:
     return ", ".join(parts)
 
 
-def _safe(text: str, limit: int = 40) -> str:
+def safe_name(text: str, limit: int = 40) -> str:
+    """`text` usable in a file name; a short hash replaces anything unsafe or too long."""
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in text)
     if safe != text or len(safe) > limit:
         safe = safe[:30] + "-" + hashlib.sha256(text.encode()).hexdigest()[:8]
@@ -55,8 +56,8 @@ def _safe(text: str, limit: int = 40) -> str:
 
 def result_path(out_dir: Path, result: dict) -> Path:
     variant = result.get("variant", "")
-    tag = f"__{_safe(variant)}" if variant else ""
-    name = (f"{result['dataset']}__{result['model']}{tag}__{_safe(result['protocol']['name'])}"
+    tag = f"__{safe_name(variant)}" if variant else ""
+    name = (f"{result['dataset']}__{result['model']}{tag}__{safe_name(result['protocol']['name'])}"
             f"__{result['profile']}__seed{result['seed']}.json")
     return Path(out_dir) / name
 
