@@ -214,6 +214,32 @@ class Predictor(ABC):
         return self
 
 
+class SubsetSampleSet(SampleSet):
+    """The samples of `base` at `positions`, as a SampleSet of its own."""
+
+    def __init__(self, base: SampleSet, positions: np.ndarray):
+        self.base, self.positions = base, np.asarray(positions, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    def gather(self, indices: np.ndarray) -> Batch:
+        return self.base.gather(self.positions[np.asarray(indices, dtype=np.int64)])
+
+
+def random_fraction(samples: SampleSet, fraction: float, seed: int) -> SampleSet:
+    """A seeded random `fraction` of `samples` in their original order (the whole set at 1)."""
+    from benchmark.errors import BenchError
+
+    if not 0 < fraction <= 1:
+        raise BenchError(f"--train-fraction {fraction}: expected a number in (0, 1]")
+    if fraction == 1:
+        return samples
+    count = max(1, int(round(fraction * len(samples))))
+    keep = np.sort(np.random.default_rng(seed).permutation(len(samples))[:count])
+    return SubsetSampleSet(samples, keep)
+
+
 class ArraySampleSet(SampleSet):
     """A SampleSet held as one in-memory Batch (for tests and small synthetic data)."""
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from benchmark import registry
 from benchmark.cache import cache_root, load_or_build
-from benchmark.contracts import FitContext
+from benchmark.contracts import FitContext, random_fraction
 from benchmark.errors import BadInput, BenchError
 from benchmark.predictions import PredictionWriter, preds_dir
 from benchmark.protocol import with_overrides
@@ -67,17 +67,6 @@ def sort_overrides(sets: dict, models: list, adapter, protocol):
             raise BenchError(f"--set {key}: not a protocol field, a {adapter.name} option or MODEL.option; "
                              f"valid keys: {', '.join(valid)}")
     return proto, data, per_model
-
-
-def train_subset(train, fraction: float, seed: int):
-    """A seeded random `fraction` of the training samples (the paper's 25 % runs)."""
-    if not 0 < fraction <= 1:
-        raise BenchError(f"--train-fraction {fraction}: expected a number in (0, 1]")
-    if fraction == 1:
-        return train
-    rng = np.random.default_rng(seed)
-    keep = np.sort(rng.permutation(len(train))[: max(1, int(round(fraction * len(train))))])
-    return train.subset(keep)
 
 
 def evaluate(predictor, test, protocol, progress=True, writer=None) -> tuple[SampleScores, float]:
@@ -139,7 +128,7 @@ def run(cfg: RunConfig) -> list[dict]:
     for name in cfg.models:
         registry.model(name)                      # fail on a bad name before any work
     protocol, adapter, data_options, model_options, splits, meta = prepare(cfg)
-    train = train_subset(splits["train"], cfg.train_fraction, cfg.seed)
+    train = random_fraction(splits["train"], cfg.train_fraction, cfg.seed)
     results = []
     for name in cfg.models:
         key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, meta["fingerprint"],

@@ -33,7 +33,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 from tqdm.auto import tqdm
 
-from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet
+from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet, random_fraction
 from benchmark.errors import BenchError
 
 PHASES = ("mse", "nll")
@@ -186,28 +186,8 @@ def maneuver_cross_entropy(out: NetOutput, inputs: dict) -> Tensor:
 # Sample subsets
 
 
-class _Subset(SampleSet):
-    """The samples of `base` at `positions` (train_fraction runs)."""
-
-    def __init__(self, base: SampleSet, positions: np.ndarray):
-        self.base, self.positions = base, np.asarray(positions, dtype=np.int64)
-
-    def __len__(self) -> int:
-        return len(self.positions)
-
-    def gather(self, indices: np.ndarray) -> Batch:
-        return self.base.gather(self.positions[np.asarray(indices, dtype=np.int64)])
-
-
-def training_subset(train: SampleSet, fraction: float, seed: int) -> SampleSet:
-    """A seeded random `fraction` of `train` (the whole set when fraction == 1)."""
-    if not 0.0 < fraction <= 1.0:
-        raise BenchError(f"--train-fraction must lie in (0, 1], got {fraction}")
-    if fraction == 1.0:
-        return train
-    count = max(1, round(fraction * len(train)))
-    positions = np.sort(np.random.default_rng([seed, 7]).permutation(len(train))[:count])
-    return _Subset(train, positions)
+# one implementation for the runner and the trainer
+training_subset = random_fraction
 
 
 # ----------------------------------------------------------------------------------------------

@@ -492,10 +492,6 @@ class WindowedSplit(SampleSet):
     def __len__(self) -> int:
         return len(self.positions)
 
-    def subset(self, keep: np.ndarray) -> WindowedSplit:
-        """The same split restricted to positions `keep` (e.g. a training fraction)."""
-        return WindowedSplit(self.tracks, self.index, self.positions[keep], self.protocol)
-
     def gather(self, indices) -> Batch:
         idx = np.asarray(indices, np.int64)
         s = self.positions[idx]
