@@ -235,7 +235,7 @@ class SocialLSTMPredictor(TorchPredictor):
                                     float(self.option("length_unit_m")))
 
     def hyperparameters(self) -> dict:
-        return dict(PAPER_SCHEDULE if self.context.profile == "paper" else QUICK_SCHEDULE)
+        return dict(PAPER_SCHEDULE if self.context.profile in ("paper", "converge") else QUICK_SCHEDULE)
 
 
 class CSLSTM(SocialLSTMPredictor):

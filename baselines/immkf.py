@@ -448,6 +448,8 @@ def fit_params(hist, fut, fut_mask, dt: float, start: IMMParams = IMMParams(), m
 
 PROFILE_DEFAULTS = {"quick": {"fit_samples": 2000, "max_evals": 300},
                     "paper": {"fit_samples": 20000, "max_evals": 600}}
+# a filter has no training loop to converge: under the converge profile it is fitted as under paper
+PROFILE_DEFAULTS["converge"] = PROFILE_DEFAULTS["paper"]
 OPTION_TYPES = {"fit_samples": int, "max_evals": int, "forecast_mixing": bool, "fit_objective": str}
 
 

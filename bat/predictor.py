@@ -73,7 +73,8 @@ class BAT(TorchPredictor):
         return BATNetwork(self.config())
 
     def hyperparameters(self) -> dict:
-        return dict(PAPER_HYPERPARAMETERS if self.context.profile == "paper" else QUICK_HYPERPARAMETERS)
+        published = self.context.profile in ("paper", "converge")
+        return dict(PAPER_HYPERPARAMETERS if published else QUICK_HYPERPARAMETERS)
 
     def loss(self, out: NetOutput, inputs: TensorBatch, phase: str) -> Tensor:
         """The paper's loss: NLL + MSE of the true-maneuver mode + lateral/longitudinal CE."""

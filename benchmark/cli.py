@@ -46,7 +46,7 @@ def cmd_run(args):
     print(render_group(results, "md"))
     if cfg.profile == "quick":
         print("note: profile 'quick' gives every neural model the same 320-step smoke-test budget; they are far "
-              "from converged. Compare architectures with --profile paper.")
+              "from converged. Compare architectures with --profile converge.")
     print(f"results written under {cfg.out}/")
 
 
@@ -141,7 +141,7 @@ def cmd_plot(args):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    if args.kind in ("rmse", "threshold"):
+    if args.kind in ("rmse", "threshold", "curves"):
         runs = Path(args.runs)
         results = load_results(runs) if runs.is_dir() else []
         if not results:
@@ -149,6 +149,8 @@ def cmd_plot(args):
         for key, group in group_results(results).items():
             if args.kind == "rmse":
                 written += plots.plot_rmse(group, out / f"rmse__{group_basename(key)}", split=args.split)
+            elif args.kind == "curves":
+                written += plots.plot_curves(group, out / f"curves__{group_basename(key)}")
             else:
                 written += plots.plot_threshold(group, out / f"threshold__{group_basename(key)}", split=args.split)
     else:
@@ -236,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="protocol field, dataset option, or MODEL.option (repeatable)")
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--profile", choices=("quick", "paper"), default="quick")
+    r.add_argument("--profile", choices=("quick", "paper", "converge"), default="quick")
     r.add_argument("--device", default="cpu")
     r.add_argument("--out", default="runs")
     r.add_argument("--train-fraction", type=float, default=1.0)
@@ -273,7 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--protocol", default="bat2024")
     rp.add_argument("--set", action="append", metavar="KEY=VALUE")
     rp.add_argument("--seed", type=int, default=0)
-    rp.add_argument("--profile", choices=("quick", "paper"), default="quick")
+    rp.add_argument("--profile", choices=("quick", "paper", "converge"), default="quick")
     rp.add_argument("--device", default="cpu")
     rp.add_argument("--out", help="results directory (default runs/reproduce-SUITE)")
     rp.add_argument("--tables", help="tables directory (default leaderboards/reproduce/SUITE)")
@@ -281,9 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=cmd_reproduce)
 
-    pl = sub.add_parser("plot", help="figures: rmse | heatmap | attention | threshold (PNG and PDF)")
-    pl.add_argument("kind", choices=("rmse", "heatmap", "attention", "threshold"))
-    pl.add_argument("--runs", default="runs", help="results directory (rmse, threshold)")
+    pl = sub.add_parser("plot", help="figures: rmse | curves | heatmap | attention | threshold (PNG and PDF)")
+    pl.add_argument("kind", choices=("rmse", "curves", "heatmap", "attention", "threshold"))
+    pl.add_argument("--runs", default="runs", help="results directory (rmse, curves, threshold)")
     pl.add_argument("--result", help="one result JSON with stored predictions (heatmap, attention)")
     pl.add_argument("--sample", type=int, help="test sample index (default: picked by --rule)")
     pl.add_argument("--rule", default="lane-change", help="sample choice: lane-change | keep | any")

@@ -227,6 +227,11 @@ class Predictor(ABC):
     @abstractmethod
     def set_state(self, state: dict) -> None: ...
 
+    def training_report(self) -> dict | None:
+        """How the last `fit` went (steps, epochs, wall seconds, validation curve, stopping reason),
+        stored in the result JSON as `training`; None for models without a training loop."""
+        return None
+
     def row_feature_specs(self) -> list[RowFeatureSpec]:
         """The per-row features this model reads from `Batch.row_features` (none by default).
 

@@ -150,6 +150,41 @@ def plot_rmse(results: list[dict], out: Path, split: str = "overall") -> list[Pa
     return _save(fig, out, caption)
 
 
+def plot_curves(results: list[dict], out: Path) -> list[Path]:
+    """Training and validation loss against optimisation step, one panel per training phase.
+
+    Lines: one per trained result (model, variant, seed), solid = validation (the fixed subsample
+    the stopping rule reads), dashed = mean training loss since the previous evaluation; a cross
+    marks the kept (best) evaluation. Results without a recorded curve (filters) are skipped.
+    """
+    dataset, protocol_name, profile = _one_group(results, "training-curve plot")
+    trained = [r for r in results if (r.get("training") or {}).get("curve")]
+    if not trained:
+        raise BenchError("training-curve plot: no result holds a training curve (filters have none; "
+                         "results written before the curves were recorded need a rerun)")
+    phases = sorted({c["phase"] for r in trained for c in r["training"]["curve"]}, key=["mse", "nll"].index)
+    fig, axes = plt.subplots(1, len(phases), figsize=(5.5 * len(phases), 4.5), squeeze=False)
+    for ax, phase in zip(axes[0], phases):
+        for result in sorted(trained, key=lambda r: (label(r), r["seed"])):
+            curve = [c for c in result["training"]["curve"] if c["phase"] == phase]
+            if not curve:
+                continue
+            x = [c.get("step", c.get("epoch")) for c in curve]
+            name = f"{label(result)}, seed {result['seed']}"
+            line, = ax.plot(x, [c["val_loss"] for c in curve], label=name)
+            ax.plot(x, [c["train_loss"] for c in curve], ls="--", color=line.get_color(), alpha=0.6)
+            best = result["training"].get("best_step")
+            if best in x and phase == curve[-1]["phase"] == result["training"]["curve"][-1]["phase"]:
+                ax.plot([best], [curve[x.index(best)]["val_loss"]], "x", color=line.get_color(), ms=8)
+        unit = "step" if "step" in trained[0]["training"]["curve"][0] else "epoch"
+        ax.set(xlabel=f"optimisation {unit}", ylabel=f"{phase} loss", title=f"{phase} phase")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, title="solid: validation, dashed: training")
+    stops = ", ".join(f"{label(r)} s{r['seed']}: {r['training'].get('stop_reason')}" for r in trained)
+    caption = f"{_context(dataset, protocol_name)}, profile {profile}; stopping: {stops}"
+    return _save(fig, out, caption)
+
+
 def _rmse_rule(result: dict) -> str:
     p = result["protocol"]
     return f"horizon rule {p['horizon']}, mode selection {p['mode']}, error frame {p['error_frame']}."

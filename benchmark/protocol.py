@@ -40,6 +40,10 @@ class Protocol:
     # split by vehicle id within each recording: id <= round(f1*max) train, <= round(f2*max) val
     split_rule: str = "vehicle-id-fraction"
     split_fractions: tuple = (0.7, 0.8)
+    # training windows: every train_stride-th window of the train split (by frame: frame % stride
+    # == 0); consecutive windows one frame apart are near-duplicates. 1 = every window (reference).
+    # Validation and test keep every window.
+    train_stride: int = 1
     # neighbour slots: grid_lanes columns (left, same, right) x grid_cells longitudinal cells.
     # lane-grid: by lane id and dy (grid_cell_m cells over +-grid_range_m);
     # nearest-k: the neighbour_k nearest vehicles closer than neighbour_radius_m (Euclidean), column by
@@ -83,6 +87,10 @@ class Protocol:
     error_frame: str = "cartesian"     # cartesian | polar
     horizon: str = "point"             # point | window
     mode: str = "predicted"            # predicted | oracle | best-of-k
+
+    def __post_init__(self):
+        if not (isinstance(self.train_stride, int) and self.train_stride >= 1):
+            raise BenchError(f"protocol field train_stride must be an integer >= 1, got {self.train_stride!r}")
 
     @property
     def hist_len(self) -> int:

@@ -191,6 +191,7 @@ def run_model(cfg, name, protocol, options, splits, meta, key, path) -> dict:
         "samples": {s: len(v) for s, v in splits.items()} | {"train_used": len(train)},
         "splits": summarise(scores, protocol, n_boot=cfg.n_boot, seed=cfg.seed),
         "train_seconds": round(train_seconds, 3), "eval_seconds": round(eval_seconds, 3),
+        "training": predictor.training_report(),
         "provenance": provenance(),
         "predictions": preds_dir(path).name,
     }

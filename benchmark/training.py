@@ -34,10 +34,12 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 from tqdm.auto import tqdm
 
+from benchmark import converge
 from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet, random_fraction
 from benchmark.errors import BenchError
 
 PHASES = ("mse", "nll")
+PROFILES = ("quick", "paper", "converge")
 SCHEDULERS = (None, "cosine-warm-restarts")
 
 # Trainer hyper-parameters, their defaults and types; each can be overridden through
@@ -55,6 +57,8 @@ TRAINER_DEFAULTS: dict = {
     "max_val_batches": None,
 }
 _INT_OR_NONE = ("max_train_batches", "max_val_batches")
+# the converge profile's rule (benchmark.converge); options only under --profile converge
+CONVERGE_DEFAULTS: dict = dict(converge.CONVERGE_RULE)
 # The 'quick' profile, shared by every neural model so that they get the same training budget:
 # 2 epochs of MSE warm-up then 2 of the model's own loss, 80 batches of 128 per epoch (320 steps,
 # 41k samples), 20 validation batches. A smoke-test budget that fits the default run into 10
@@ -268,9 +272,10 @@ class TorchPredictor(Predictor):
     def _check_options(self) -> None:
         if self.option_defaults is None:
             return
-        unknown = set(self.context.options) - set(TRAINER_DEFAULTS) - set(self.option_defaults)
+        trainer_keys = set(TRAINER_DEFAULTS) | set(CONVERGE_DEFAULTS)
+        unknown = set(self.context.options) - trainer_keys - set(self.option_defaults)
         if unknown:
-            valid = sorted(set(TRAINER_DEFAULTS) | set(self.option_defaults))
+            valid = sorted(trainer_keys | set(self.option_defaults))
             raise BenchError(f"model '{self.name}': unknown option(s) {', '.join(sorted(unknown))}; "
                              f"valid options: {', '.join(valid)}")
 
@@ -280,14 +285,32 @@ class TorchPredictor(Predictor):
         return _parse_option(key, self.context.options.get(key, default), default)
 
     def settings(self) -> dict:
-        """TRAINER_DEFAULTS, then the profile's hyperparameters(), then context.options."""
-        if self.context.profile not in ("quick", "paper"):
-            raise BenchError(f"unknown profile '{self.context.profile}'; valid profiles: paper, quick")
+        """TRAINER_DEFAULTS, then the profile's hyperparameters(), then context.options.
+
+        Under `converge`, the published optimiser settings of hyperparameters() (which returns the
+        paper profile's) plus the converge rule (benchmark.converge), each overridable by an option.
+        """
+        profile = self.context.profile
+        if profile not in PROFILES:
+            raise BenchError(f"unknown profile '{profile}'; valid profiles: {', '.join(sorted(PROFILES))}")
         merged = {**TRAINER_DEFAULTS, **self.hyperparameters()}
-        for key, default in TRAINER_DEFAULTS.items():
+        defaults = dict(TRAINER_DEFAULTS)
+        if profile == "converge":
+            merged.update({k: v for k, v in CONVERGE_DEFAULTS.items() if k != "max_val_batches"})
+            merged["max_val_batches"] = CONVERGE_DEFAULTS["max_val_batches"]
+            merged["max_train_batches"] = None
+            defaults.update(CONVERGE_DEFAULTS)
+        else:
+            misplaced = sorted(set(self.context.options) & (set(CONVERGE_DEFAULTS) - set(TRAINER_DEFAULTS)))
+            if misplaced:
+                raise BenchError(f"model '{self.name}': option(s) {', '.join(misplaced)} apply only under "
+                                 f"--profile converge (this run uses '{profile}')")
+        for key, default in defaults.items():
             if key in self.context.options:
                 merged[key] = _parse_option(key, self.context.options[key], default)
         _check_settings(merged)
+        if profile == "converge":
+            converge.check_rule(merged)
         return merged
 
     @property
@@ -311,6 +334,8 @@ class TorchPredictor(Predictor):
         scheduler = _make_scheduler(optimizer, hp)
         run = _RunState(best_loss=math.inf, best_phase=None, best_network=None)
         path, fingerprint = self._checkpoint_path(), self._fingerprint(hp, train, val)
+        if self.context.profile == "converge":
+            return self._fit_converge(hp, train, val, optimizer, scheduler, run, path, fingerprint)
         start = self._resume(path, fingerprint, optimizer, scheduler, run)
         for epoch in range(start, hp["epochs"]):
             self._run_epoch(epoch, hp, train, val, optimizer, scheduler, run)
@@ -318,7 +343,34 @@ class TorchPredictor(Predictor):
                 self._write_checkpoint(path, fingerprint, epoch + 1, optimizer, scheduler, run)
         self.network.load_state_dict(run.best_network)
         self.best_epoch = run.best_epoch
+        self._report = {"profile": self.context.profile, "stop_reason": "fixed schedule",
+                        "epochs": len(self.history), "steps": sum(h.get("steps", 0) for h in self.history),
+                        "wall_seconds": round(sum(h["seconds"] for h in self.history), 3),
+                        "best_epoch": self.best_epoch, "train_samples": len(train), "curve": self.history}
         return self
+
+    def _fit_converge(self, hp, train, val, optimizer, scheduler, run, path, fingerprint) -> TorchPredictor:
+        run.state = self._resume_converge(path, fingerprint, optimizer, scheduler, run)
+
+        def checkpoint(state):
+            if path is not None:
+                self._write_checkpoint(path, fingerprint, state.epoch, optimizer, scheduler, run,
+                                       converge_state=state.to_dict())
+
+        state = converge.fit_converge(self, train, val, hp, optimizer, scheduler, run, checkpoint)
+        checkpoint(state)
+        self.network.load_state_dict(run.best_network)
+        self.best_epoch = state.best_step
+        self.history = state.curve
+        self._report = converge.report(state, hp, len(train))
+        return self
+
+    def training_report(self) -> dict | None:
+        """How the last fit went: steps, epochs, wall seconds, curve, why it stopped (or None)."""
+        return getattr(self, "_report", None)
+
+    def progress_bar(self, **kwargs):
+        return tqdm(disable=not self.context.progress, leave=False, **kwargs)
 
     def _run_epoch(self, epoch, hp, train, val, optimizer, scheduler, run) -> None:
         phase = "mse" if epoch < hp["pretrain_epochs"] else "nll"
@@ -330,6 +382,7 @@ class TorchPredictor(Predictor):
             run.best_network = _cpu_copy(self.network.state_dict())
         self.history.append({
             "epoch": epoch + 1, "phase": phase, "train_loss": train_loss, "val_loss": val_loss,
+            "steps": _batch_count(len(train), hp["batch_size"], hp["max_train_batches"]),
             "lr": optimizer.param_groups[0]["lr"], "seconds": time.perf_counter() - started})
 
     def _train_epoch(self, epoch, phase, hp, train, optimizer, scheduler) -> float:
@@ -397,7 +450,8 @@ class TorchPredictor(Predictor):
                   "n_train": len(train), "n_val": len(val), "protocol": repr(self.context.protocol)}
         return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
 
-    def _write_checkpoint(self, path, fingerprint, epochs_done, optimizer, scheduler, run) -> None:
+    def _write_checkpoint(self, path, fingerprint, epochs_done, optimizer, scheduler, run,
+                          converge_state: dict | None = None) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         blob = {
             "fingerprint": fingerprint, "epochs_done": epochs_done,
@@ -407,6 +461,7 @@ class TorchPredictor(Predictor):
             "best_network": run.best_network, "history": self.history,
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            "converge_state": converge_state,
         }
         tmp = path.with_suffix(".tmp")
         torch.save(blob, tmp)
@@ -414,7 +469,7 @@ class TorchPredictor(Predictor):
 
     def _resume(self, path, fingerprint, optimizer, scheduler, run) -> int:
         """Restore a checkpoint if one exists; returns the number of epochs already done."""
-        self.history, self.resumed_from_epoch = [], 0
+        self.history, self.resumed_from_epoch, self._resumed_converge_state = [], 0, None
         if path is None or not path.exists():
             return 0
         blob = torch.load(path, map_location="cpu", weights_only=True)
@@ -433,7 +488,21 @@ class TorchPredictor(Predictor):
         if blob["cuda_rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(blob["cuda_rng"])
         self.resumed_from_epoch = blob["epochs_done"]
+        self._resumed_converge_state = blob.get("converge_state")
         return blob["epochs_done"]
+
+    def _resume_converge(self, path, fingerprint, optimizer, scheduler, run):
+        """The ConvergeState of a matching checkpoint (network, optimiser, RNG restored), or None."""
+        self._resume(path, fingerprint, optimizer, scheduler, run)
+        blob = self._resumed_converge_state
+        if blob is None:
+            if self.resumed_from_epoch:
+                raise BenchError(f"{path}: this checkpoint was not written by a converge run; delete it "
+                                 "or rerun with --force")
+            return None
+        state = converge.restore(blob)
+        self.resumed_from_epoch = state.step
+        return state
 
     # -- predict and state --------------------------------------------------------------------
 
@@ -466,6 +535,8 @@ class _RunState:
     best_phase: str | None
     best_network: dict | None
     best_epoch: int | None = None
+    state: object = None        # converge profile: the resumed ConvergeState
+    n_batches: int = 0
 
 
 def net_output_to_prediction(out: NetOutput) -> Prediction:

@@ -583,6 +583,12 @@ class WindowedSplit(SampleSet):
 
 
 def split_sets(tracks: TrackArrays, index: SampleIndex, protocol: Protocol) -> dict:
-    """{'train' | 'val' | 'test': WindowedSplit}."""
-    return {name: WindowedSplit(tracks, index, np.flatnonzero(index.split == code), protocol)
-            for code, name in enumerate(SPLITS)}
+    """{'train' | 'val' | 'test': WindowedSplit}; the train split keeps every
+    `protocol.train_stride`-th window (frame % train_stride == 0)."""
+    sets = {}
+    for code, name in enumerate(SPLITS):
+        positions = np.flatnonzero(index.split == code)
+        if name == "train" and protocol.train_stride > 1:
+            positions = positions[tracks.frame[index.row[positions]] % protocol.train_stride == 0]
+        sets[name] = WindowedSplit(tracks, index, positions, protocol)
+    return sets

@@ -169,3 +169,24 @@ def test_attention_scene_needs_attention(tmp_path):
     del arrays["attention"]
     with pytest.raises(BenchError, match="no 'attention'"):
         plots.plot_attention_scene(arrays, 2, tmp_path / "scene")
+
+
+def with_curve(result, val_losses, phases=None, stop="converged"):
+    phases = phases or ["nll"] * len(val_losses)
+    curve = [{"step": 100 * (i + 1), "phase": p, "train_loss": v + 0.1, "val_loss": v, "improved": True}
+             for i, (v, p) in enumerate(zip(val_losses, phases))]
+    best = min((c for c in curve if c["phase"] == phases[-1]), key=lambda c: c["val_loss"])["step"]
+    return {**result, "training": {"curve": curve, "stop_reason": stop, "best_step": best}}
+
+
+def test_plot_curves_draws_every_trained_result_and_skips_filters(tmp_path):
+    results = [with_curve(make_result("cslstm"), [3.0, 2.0, 1.5, 1.6], ["mse", "mse", "nll", "nll"]),
+               with_curve(make_result("bat"), [2.5, 1.0, 0.9], stop="capped"), make_result("cv")]
+    assert_figure_files(plots.plot_curves(results, tmp_path / "curves"), "curves")
+    other = [with_curve(make_result("cslstm"), [3.0, 2.0, 1.5, 0.2], ["mse", "mse", "nll", "nll"])]
+    assert plots.plot_curves(other, tmp_path / "o")[0].read_bytes() != (tmp_path / "curves.png").read_bytes()
+
+
+def test_plot_curves_needs_a_recorded_curve(tmp_path):
+    with pytest.raises(BenchError, match="no result holds a training curve"):
+        plots.plot_curves([make_result("cv")], tmp_path / "x")
