@@ -240,12 +240,14 @@ class SocialLSTMPredictor(TorchPredictor):
 
 class CSLSTM(SocialLSTMPredictor):
     name = "cslstm"
+    in_default_run = True
     description = "CS-LSTM: convolutional social pooling LSTM encoder-decoder, unimodal (Deo & Trivedi 2018)"
     pooling, maneuvers = "conv", False
 
 
 class CSLSTMManeuver(SocialLSTMPredictor):
     name = "cslstm-m"
+    in_default_run = True
     description = ("CS-LSTM(M): convolutional social pooling with maneuver-conditioned decoder, "
                    "one mode per lateral x longitudinal maneuver (Deo & Trivedi 2018)")
     pooling, maneuvers = "conv", True

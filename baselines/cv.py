@@ -16,6 +16,7 @@ MIN_SIGMA_M = 1e-3
 
 class ConstantVelocity(Predictor):
     name = "cv"
+    in_default_run = True
     description = "constant velocity from the last two history points, spread fitted per step"
 
     def __init__(self, context):

@@ -484,6 +484,7 @@ class IMMKF(Predictor):
     """CV + CA interacting-multiple-model Kalman filter over the ego history (see module doc)."""
 
     name = "immkf"
+    in_default_run = True
     description = "IMM Kalman filter (CV + CA), noise and switching fitted on the training split"
 
     def __init__(self, context: FitContext):

@@ -14,5 +14,6 @@ from baselines.cslstm import SocialLSTMPredictor
 
 class SLSTM(SocialLSTMPredictor):
     name = "slstm"
+    in_default_run = True
     description = "S-LSTM: LSTM encoder-decoder with fully connected social pooling on the 13x3 grid"
     pooling, maneuvers = "fc", False

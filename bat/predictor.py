@@ -41,6 +41,7 @@ class BAT(TorchPredictor):
     """BAT, model E: behaviour-, interaction-, priority- and position-aware modules, polar frame."""
 
     name = "bat"
+    in_default_run = True
     description = "BAT (Liao et al. 2024), implemented from the paper: model E, all modules, polar frame"
     option_defaults = {"radius_ft": 25.0, **_SIZE_DEFAULTS}
     # which modules exist; the ablation subclasses change these
@@ -87,6 +88,7 @@ class BATCartesian(BAT):
     """Ablation A: every position-encoding layer reads Cartesian (x, y) instead of (rho, theta)."""
 
     name = "bat-cartesian"
+    in_default_run = False
     description = "BAT ablation A: Cartesian instead of polar coordinates"
     coordinates = "cartesian"
 
@@ -95,6 +97,7 @@ class BATNoBehavior(BAT):
     """Ablation B: no behaviour-aware module (no graph features, no behaviour LSTM)."""
 
     name = "bat-nobehavior"
+    in_default_run = False
     description = "BAT ablation B: without the behaviour-aware module"
     use_behaviour = False
 
@@ -104,6 +107,7 @@ class BATNoInteraction(BAT):
     priority module either; neighbours still shape the behaviour features through the graph."""
 
     name = "bat-nointeraction"
+    in_default_run = False
     description = "BAT ablation C: without the interaction-aware (and so the priority-aware) module"
     use_interaction = False
     use_priority = False
@@ -113,6 +117,7 @@ class BATNoPriority(BAT):
     """Ablation D: no priority-aware module; the neighbour encodings are max-pooled directly."""
 
     name = "bat-nopriority"
+    in_default_run = False
     description = "BAT ablation D: without the priority-aware module (plain max-pooling)"
     use_priority = False
 

@@ -210,6 +210,8 @@ class Predictor(ABC):
     description: str = ""
     # options that make the model small and fast enough for the registry-driven test
     tiny_options: dict = {}
+    # True: trained by a plain `bench run` (no --models); ablations and variants leave it False
+    in_default_run: bool = False
 
     def __init__(self, context: FitContext):
         self.context = context

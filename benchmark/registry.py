@@ -65,6 +65,12 @@ def model(name: str):
     return load("model", name)
 
 
+def default_models() -> list[str]:
+    """The models `bench run` trains when none are named: those whose class sets
+    `in_default_run = True` (the mission's models; ablations run through `bench reproduce`)."""
+    return [name for name in names("model") if getattr(model(name), "in_default_run", False)]
+
+
 def dataset(name: str):
     return load("dataset", name)()
 

@@ -55,3 +55,7 @@ def test_cv_is_exact_on_constant_velocity(tmp_path):
     model = make("cv", tmp_path).fit(train, train)
     batch = synthetic_split(16, seed=5, noise_m=0.0).gather(np.arange(16))
     np.testing.assert_allclose(model.predict(batch).mu[:, 0], batch.fut, atol=1e-4)
+
+
+def test_the_default_run_trains_the_mission_models_and_no_ablation():
+    assert registry.default_models() == ["bat", "cslstm", "cslstm-m", "cv", "immkf", "slstm"]
