@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from benchmark.contracts import Batch, Prediction, Predictor, SampleSet
+from benchmark.errors import BenchError
 
 MIN_SIGMA_M = 1e-3
 
@@ -48,6 +49,8 @@ class ConstantVelocity(Predictor):
         return self
 
     def predict(self, batch: Batch) -> Prediction:
+        if self.sigma is None:
+            raise BenchError("cv: predict called before fit or load")
         n = len(batch)
         mu = self.extrapolate(batch.hist.astype(np.float64))[:, None]
         sigma = np.broadcast_to(self.sigma, (n, 1) + self.sigma.shape).copy()
@@ -55,6 +58,8 @@ class ConstantVelocity(Predictor):
         return Prediction(mu, sigma, rho, np.ones((n, 1)))
 
     def get_state(self) -> dict:
+        if self.sigma is None:
+            raise BenchError("cv: nothing to save before fit")
         return {"sigma": self.sigma, "rho": self.rho}
 
     def set_state(self, state: dict) -> None:

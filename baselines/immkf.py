@@ -483,6 +483,7 @@ class IMMKF(Predictor):
 
     name = "immkf"
     description = "IMM Kalman filter (CV + CA), noise and switching fitted on the training split"
+    tiny_options = {"fit_samples": "100", "max_evals": "40"}     # a short search for contract checks
 
     def __init__(self, context: FitContext):
         super().__init__(context)

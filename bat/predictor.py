@@ -43,6 +43,10 @@ class BAT(TorchPredictor):
     name = "bat"
     description = "BAT (Liao et al. 2024), implemented from the paper: model E, all modules, polar frame"
     option_defaults = {"radius_ft": 25.0, **_SIZE_DEFAULTS}
+    # small layers for the registry-driven contract check (benchmark.testing.check_predictor)
+    tiny_options = {**TorchPredictor.tiny_options, "position_embedding": "8", "behaviour_embedding": "4",
+                    "behaviour_hidden": "6", "interaction_hidden": "10", "position_hidden": "12",
+                    "priority_hidden": "14", "fusion_size": "16", "decoder_hidden": "16"}
     # which modules exist; the ablation subclasses change these
     coordinates = "polar"
     use_behaviour = True

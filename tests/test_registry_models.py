@@ -1,15 +1,27 @@
-"""Every registered model, through the registry: fit, predict, validate, determinism, save/load."""
+"""Every registered model through the registry and `benchmark.testing.check_predictor` (fit,
+predict, validated Prediction, determinism, save / load, refusing another model's file, predict
+before fit, registered name, gradients of torch models)."""
 
 import numpy as np
 import pytest
+import torch
 
 from benchmark import registry
 from benchmark.contracts import FitContext
 from benchmark.errors import UnknownName
 from benchmark.protocol import Protocol
-from benchmark.testing import synthetic_split
+from benchmark.testing import check_predictor, synthetic_split
 
 MODELS = registry.names("model")
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One torch thread: the suite runs on a 2-core machine, where contention only slows it down."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def make(name, tmp_path, seed=0):
@@ -20,25 +32,9 @@ def make(name, tmp_path, seed=0):
     return cls(ctx)
 
 
-@pytest.fixture(scope="module")
-def data():
-    return synthetic_split(256, seed=1), synthetic_split(64, seed=2), synthetic_split(32, seed=3)
-
-
 @pytest.mark.parametrize("name", MODELS)
-def test_model_contract(name, data, tmp_path):
-    train, val, test = data
-    batch = test.gather(np.arange(len(test)))
-    model = make(name, tmp_path).fit(train, val)
-    pred = model.predict(batch).validate(n=len(batch), steps=Protocol().fut_len)
-    assert np.isfinite(pred.mu).all()
-    again = make(name, tmp_path / "again").fit(train, val).predict(batch)
-    np.testing.assert_array_equal(pred.mu, again.mu)
-    np.testing.assert_array_equal(pred.sigma, again.sigma)
-    model.save(tmp_path / "m.pkl")
-    loaded = make(name, tmp_path / "loaded").load(tmp_path / "m.pkl").predict(batch)
-    np.testing.assert_array_equal(pred.mu, loaded.mu)
-    np.testing.assert_array_equal(pred.probs, loaded.probs)
+def test_model_contract(name, tmp_path):
+    check_predictor(registry.model(name), workdir=tmp_path)
 
 
 def test_builtin_models_are_registered():
