@@ -1,5 +1,7 @@
-"""S-LSTM, CS-LSTM and CS-LSTM(M): overfitting, output contract, determinism, save/load, the
-social grid layout, maneuver modes from the protocol, and the throughput figures."""
+"""S-LSTM, CS-LSTM and CS-LSTM(M): overfitting, mode layout, the seed, the social grid layout,
+maneuver modes from the protocol, and the throughput figures. The model contract (validated
+output, determinism, save / load, gradients) is checked for every registered model by
+benchmark.testing.check_predictor in test_registry_models.py."""
 
 from __future__ import annotations
 
@@ -64,7 +66,6 @@ def test_overfits_64_samples(cls):
 def test_prediction_satisfies_the_contract(cls):
     pred = make(cls).fit(TRAIN, VAL).predict(TEST_BATCH)
     K = PROTOCOL.num_lat * PROTOCOL.num_lon if cls is CSLSTMManeuver else 1
-    pred.validate(n=12, steps=PROTOCOL.fut_len)
     assert pred.shape == (12, K, PROTOCOL.fut_len)
     if cls is CSLSTMManeuver:
         np.testing.assert_array_equal(pred.mode_maneuvers, [[a, b] for a in range(3) for b in range(2)])
@@ -96,25 +97,11 @@ def test_teacher_forced_training_output_equals_the_true_mode_of_eval_output():
 
 
 @pytest.mark.parametrize("cls", MODELS)
-def test_deterministic_under_a_seed(cls):
+def test_the_seed_changes_the_fit(cls):
+    """(Same seed, same output: benchmark.testing.check_predictor, run over the registry.)"""
     a = make(cls, seed=4).fit(TRAIN, VAL).predict(TEST_BATCH)
-    b = make(cls, seed=4).fit(TRAIN, VAL).predict(TEST_BATCH)
     c = make(cls, seed=5).fit(TRAIN, VAL).predict(TEST_BATCH)
-    np.testing.assert_array_equal(a.mu, b.mu)
-    np.testing.assert_array_equal(a.sigma, b.sigma)
     assert not np.array_equal(a.mu, c.mu)
-
-
-@pytest.mark.parametrize("cls", MODELS)
-def test_save_load_round_trip_gives_identical_predictions(cls, tmp_path):
-    model = make(cls).fit(TRAIN, VAL)
-    model.save(tmp_path / "model.pkl")
-    loaded = make(cls).load(tmp_path / "model.pkl")
-    a, b = model.predict(TEST_BATCH), loaded.predict(TEST_BATCH)
-    for name in ("mu", "sigma", "rho", "probs"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    with pytest.raises(ValueError, match="holds a"):
-        make(SLSTM if cls is not SLSTM else CSLSTM).load(tmp_path / "model.pkl")
 
 
 @pytest.mark.parametrize("cls", MODELS)
