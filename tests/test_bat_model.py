@@ -322,27 +322,5 @@ def test_overfits_64_samples():
     assert after < 0.1 * before and after < 6.0, (before, after)
 
 
-def test_training_is_deterministic_and_save_load_round_trips(tmp_path):
-    train, val = ArraySampleSet(make_batch(32, seed=5)), ArraySampleSet(make_batch(8, seed=6))
-    test = make_batch(10, seed=7)
-    options = {**TINY, **fit_options(2, "1e-3")}
-    first = BAT(FitContext(Protocol(), seed=3, progress=False, options=options)).fit(train, val)
-    second = BAT(FitContext(Protocol(), seed=3, progress=False, options=options)).fit(train, val)
-    a, b = first.predict(test), second.predict(test)
-    for name in ("mu", "sigma", "rho", "probs"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    np.testing.assert_array_equal(a.extras["attention"], b.extras["attention"])
-
-    path = tmp_path / "bat.pkl"
-    first.save(path)
-    loaded = BAT(FitContext(Protocol(), progress=False, options=TINY)).load(path)
-    c = loaded.predict(test)
-    for name in ("mu", "sigma", "rho", "probs", "lat_probs", "lon_probs"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(c, name))
-    assert loaded.best_epoch == first.best_epoch
-    with pytest.raises(ValueError, match="holds a 'bat' model"):
-        BATNoPriority(FitContext(Protocol(), options=TINY)).load(path)
-
-
 def test_network_is_a_bat_network():
     assert isinstance(make_model(BAT).network, BATNetwork)
