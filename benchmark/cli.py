@@ -201,7 +201,7 @@ def cmd_data(args):
 
         adapter = registry.dataset(args.dataset)
         sets = parse_sets(args.set)
-        options = {k: v for k, v in sets.items() if k in getattr(adapter, "option_names", ())}
+        options = {k: v for k, v in sets.items() if k in adapter.option_names}
         protocol = with_overrides(registry.protocol(args.protocol), {k: v for k, v in sets.items() if k not in options})
         data = adapter.load(args.data_dir, options, progress=not args.no_progress)
         for path in export_cslstm_mat(data, protocol, Path(args.out)):

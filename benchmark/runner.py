@@ -60,10 +60,10 @@ def sort_overrides(sets: dict, models: list, adapter, protocol):
                 per_model[m][option] = value
         elif canonical_field(key) in protocol_fields:
             proto[key] = value
-        elif key in getattr(adapter, "option_names", ()):
+        elif key in adapter.option_names:
             data[key] = value
         else:
-            valid = sorted(protocol_fields | set(getattr(adapter, "option_names", ())))
+            valid = sorted(protocol_fields | set(adapter.option_names))
             raise BenchError(f"--set {key}: not a protocol field, a {adapter.name} option or MODEL.option; "
                              f"valid keys: {', '.join(valid)}")
     return proto, data, per_model
@@ -100,7 +100,7 @@ def check_usable(tracks, index, meta, protocol, adapter):
         what = (f"no usable vehicle: none has {protocol.min_past_rows + 1} rows ({protocol.min_past_rows} "
                 "frames of history) and a later frame")
         source = info.get("source", f"recording {number}")
-        if not getattr(adapter, "allow_unusable_recordings", False) or not with_samples:
+        if not adapter.allow_unusable_recordings or not with_samples:
             raise BadInput(source, what)
         print(f"bench: warning: {source}: {what}; it adds no sample", file=sys.stderr)
 

@@ -212,3 +212,153 @@ class _Other(Predictor):
 
     def set_state(self, state: dict) -> None:
         pass
+
+
+def check_adapter(cls, data_dir, options: dict | None = None, protocol: Protocol | None = None) -> None:
+    """Check that a `DatasetAdapter` subclass keeps the adapter contract on the files in `data_dir`
+    (a small valid fixture of the format); AssertionError says what broke::
+
+        from benchmark.testing import check_adapter
+
+        def test_contract(tmp_path):
+            check_adapter(MyAdapter, write_my_fixture(tmp_path))
+
+    - declared hooks: `name` set, `option_names` a tuple of strings, the flags booleans; an
+      unavailable adapter has an `unavailable_reason` and refuses `files` and `load` with a
+      BenchError (nothing more is checked);
+    - `files` lists existing files, in the same order every time;
+    - schema: `load` gives a TrackData whose table passes `benchmark.data.schema.validate_tracks`,
+      has exactly the canonical columns in order, is sorted by (recording, vehicle_id, frame), is
+      not empty, and names every recording of the table in `recordings`;
+    - units: per recording one time step per frame; |speed| agrees with the displacement between
+      consecutive rows (median ratio in 0.8..1.25: a foot or km/h left unconverted is 3.3 or 3.6);
+      median vehicle length in 2..20 m and width in 1..5 m;
+    - determinism: two loads give identical tables and recordings, two fingerprints agree, and two
+      `index` calls under `protocol` (default `Protocol()`) give identical sample indexes;
+    - bad input: a missing directory, an empty directory (both only if `needs_data_dir`) and the
+      fixture with its first file replaced by garbage are each refused with a one-line BenchError
+      (through `files`, `load` or `index`), never another exception.
+
+    A `prewindowed` adapter is checked through `index` only (it has no track table).
+    """
+    import dataclasses
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    import pandas as pd
+
+    from benchmark.data.base import DatasetAdapter
+    from benchmark.data.schema import KEY, TRACK_COLUMNS, validate_tracks
+    from benchmark.errors import BenchError
+    from benchmark.tracks import TrackData
+
+    assert isinstance(cls, type) and issubclass(cls, DatasetAdapter), f"{cls!r} is not a DatasetAdapter subclass"
+    name = cls.name
+    assert isinstance(name, str) and name not in ("", "?"), f"{cls.__name__}: set the class attribute name"
+    assert isinstance(cls.option_names, tuple) and all(isinstance(k, str) for k in cls.option_names), \
+        f"{name}: option_names must be a tuple of strings, got {cls.option_names!r}"
+    for flag in ("available", "needs_data_dir", "allow_unusable_recordings", "prewindowed"):
+        assert isinstance(getattr(cls, flag), bool), f"{name}: {flag} must be True or False"
+    adapter = cls()
+    options = dict(options or {})
+    if not adapter.available:
+        assert adapter.unavailable_reason, f"{name}: an unavailable adapter must say why (unavailable_reason)"
+        for call in (lambda: adapter.files(data_dir, options), lambda: adapter.load(data_dir, options, False)):
+            _expect_bench_error(call, f"{name} (unavailable)")
+        return
+    protocol = protocol or Protocol()
+    data_dir = Path(data_dir)
+
+    files = adapter.files(data_dir, options)
+    assert files and all(Path(p).is_file() for p in files), f"{name}: files() must list existing files: {files}"
+    assert list(files) == list(adapter.files(data_dir, options)), f"{name}: files() lists the files in varying order"
+    assert adapter.fingerprint(data_dir, options) == adapter.fingerprint(data_dir, options), \
+        f"{name}: two fingerprints of the same files differ"
+
+    if not adapter.prewindowed:
+        data = adapter.load(data_dir, options, progress=False)
+        assert isinstance(data, TrackData), f"{name}: load returned {type(data).__name__}, not TrackData"
+        tracks = data.tracks
+        assert len(tracks), f"{name}: load gave an empty table"
+        assert tuple(tracks.columns) == TRACK_COLUMNS, \
+            f"{name}: columns {list(tracks.columns)}, expected {TRACK_COLUMNS}"
+        try:
+            validate_tracks(tracks.copy(), source=f"{name} table")
+        except BenchError as exc:
+            raise AssertionError(f"{name}: the table breaks the schema: {exc}") from None
+        keys = tracks[KEY].to_numpy()
+        order = np.lexsort(keys.T[::-1])
+        assert np.array_equal(order, np.arange(len(tracks))), f"{name}: rows not sorted by {KEY}"
+        unnamed = set(tracks["recording"].unique().tolist()) - {int(r) for r in data.recordings}
+        assert not unnamed, f"{name}: recordings {sorted(unnamed)} are not described in TrackData.recordings"
+        _check_units(name, tracks)
+        again = adapter.load(data_dir, options, progress=False)
+        pd.testing.assert_frame_equal(tracks, again.tracks, obj=f"{name}: two loads")
+        assert data.recordings == again.recordings, f"{name}: two loads describe the recordings differently"
+
+    first = adapter.index(data_dir, options, protocol, progress=False)
+    second = adapter.index(data_dir, options, protocol, progress=False)
+    for part, a, b in (("tracks", first[0], second[0]), ("index", first[1], second[1])):
+        for f in dataclasses.fields(a):
+            np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name),
+                                          err_msg=f"{name}: two index calls differ in {part}.{f.name}")
+
+    with tempfile.TemporaryDirectory(prefix=f"check-{name}-") as tmp:
+        tmp = Path(tmp)
+        if adapter.needs_data_dir:       # else a missing or empty directory is one to make the data in
+            _expect_bad_input(adapter, tmp / "missing", options, protocol, "a missing directory")
+            (tmp / "empty").mkdir()
+            _expect_bad_input(adapter, tmp / "empty", options, protocol, "an empty directory")
+        broken = tmp / "broken"
+        shutil.copytree(data_dir, broken)
+        victim = broken / Path(files[0]).relative_to(data_dir)
+        victim.write_bytes(b"\x00\xffthis is not a data file\n1,2\n")
+        _expect_bad_input(adapter, broken, options, protocol, f"{victim.name} replaced by garbage")
+
+
+def _check_units(name: str, tracks) -> None:
+    """Plausibility of the SI units: time per frame, speed against displacement, vehicle sizes."""
+    rec, veh, frame = (tracks[c].to_numpy() for c in ("recording", "vehicle_id", "frame"))
+    t, x, y, speed = (tracks[c].to_numpy(float) for c in ("t", "x", "y", "speed"))
+    same = (rec[1:] == rec[:-1]) & (veh[1:] == veh[:-1]) & (frame[1:] == frame[:-1] + 1)
+    assert same.any(), f"{name}: no vehicle has two consecutive frames"
+    dt = (t[1:] - t[:-1])[same]
+    for r in np.unique(rec[1:][same]):
+        steps = dt[rec[1:][same] == r]
+        assert steps.min() > 0 and np.allclose(steps, steps[0], rtol=1e-3, atol=1e-6), \
+            f"{name}: recording {r}: t does not advance by one fixed step per frame ({steps.min()}..{steps.max()} s)"
+    moved = np.hypot((x[1:] - x[:-1])[same], (y[1:] - y[:-1])[same]) / dt
+    fast = np.abs(speed[1:][same]) > 2.0
+    if fast.sum() >= 10:
+        ratio = float(np.median(moved[fast] / np.abs(speed[1:][same][fast])))
+        assert 0.8 <= ratio <= 1.25, (f"{name}: displacement per second / speed has median {ratio:.3g}; "
+                                      "expected about 1 (positions in m, speed in m/s, t in s)")
+    first = np.r_[True, (rec[1:] != rec[:-1]) | (veh[1:] != veh[:-1])]
+    for column, (low, high) in (("length", (2.0, 20.0)), ("width", (1.0, 5.0))):
+        median = float(np.median(tracks[column].to_numpy(float)[first]))
+        assert low <= median <= high, f"{name}: median vehicle {column} {median:.3g} m, expected {low}..{high} m"
+
+
+def _expect_bench_error(call, what: str) -> None:
+    from benchmark.errors import BenchError
+
+    try:
+        call()
+    except BenchError as exc:
+        assert "\n" not in str(exc), f"{what}: the error spans lines: {exc!s}"
+        return
+    except Exception as exc:
+        raise AssertionError(f"{what}: raised {type(exc).__name__}: {exc} (expected a one-line BenchError)") from exc
+    raise AssertionError(f"{what}: no error")
+
+
+def _expect_bad_input(adapter, data_dir, options, protocol, what: str) -> None:
+    def read():
+        adapter.files(data_dir, options)
+        if adapter.prewindowed:
+            adapter.index(data_dir, options, protocol, progress=False)
+        else:
+            adapter.load(data_dir, options, progress=False)
+
+    _expect_bench_error(read, f"{adapter.name}: {what}")

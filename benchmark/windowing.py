@@ -50,9 +50,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from benchmark.contracts import Batch, SampleSet
-from benchmark.data.base import TrackData
 from benchmark.errors import BenchError
 from benchmark.protocol import Protocol
+from benchmark.tracks import TrackData
 
 SPLITS = ("train", "val", "test")
 _CHUNK = 200_000  # samples per neighbour-search chunk: bounds the candidate-pair memory

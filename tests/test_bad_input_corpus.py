@@ -37,7 +37,7 @@ def loaded(kind, directory):
     from benchmark.protocol import get_protocol
 
     adapter = registry.dataset(corpus.ADAPTER_OF[kind])
-    if hasattr(adapter, "index"):
+    if adapter.prewindowed:
         tracks, index, _ = adapter.index(directory, {}, get_protocol("from-file"))
         return {f"{name}.{key}": np.asarray(value) for name, obj in (("tracks", tracks), ("index", index))
                 for key, value in vars(obj).items()}

@@ -200,7 +200,7 @@ def test_unreadable_file_is_one_line(kind, name, tmp_path, monkeypatch, capsys):
     deny(monkeypatch, d / name)
     adapter = registry.dataset(corpus.ADAPTER_OF[kind])
     with pytest.raises(BadInput, match="cannot be read \\(Permission denied\\)") as info:
-        if hasattr(adapter, "index"):
+        if adapter.prewindowed:
             adapter.index(d, {}, Protocol().replace(split_rule="from-file", lat_rule="from-file",
                                                     lon_rule="from-file"))
         else:

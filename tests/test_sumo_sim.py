@@ -456,3 +456,9 @@ def test_noise_is_part_of_the_fingerprint(sim_dir):
     assert adapter.fingerprint(sim_dir, options) == default
     with pytest.raises(BenchError, match=r"noise=video: expected one of none, ngsim$"):
         adapter.fingerprint(sim_dir, {**options, "noise": "video"})
+
+
+def test_adapter_contract(sim_dir):
+    from benchmark.testing import check_adapter
+
+    check_adapter(sumo_sim.SimUs101Adapter, sim_dir, options={"minutes": str(MINUTES), "seed": "7"})

@@ -4,51 +4,61 @@ from __future__ import annotations
 
 import hashlib
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import pandas as pd
-
 from benchmark.errors import BadInput
+from benchmark.tracks import TrackData  # the adapters' output type, defined in the core
 
-
-@dataclass
-class TrackData:
-    """A validated canonical track table plus what is known about each recording.
-
-    tracks: see benchmark.data.schema (metres, seconds, lane 1 = leftmost).
-    recordings: {recording number: {"location": "us-101" | "i-80" | ..., "source": file name, ...}}
-    meta: free-form dataset facts (e.g. a simulator's seed and ground-truth driver styles).
-    """
-
-    tracks: pd.DataFrame
-    recordings: dict = field(default_factory=dict)
-    meta: dict = field(default_factory=dict)
-
-    def location_of(self, recording: int) -> str:
-        return self.recordings.get(int(recording), {}).get("location", "")
+__all__ = ["DatasetAdapter", "TrackData", "require_dir"]
 
 
 class DatasetAdapter(ABC):
     """One dataset format. Subclasses convert units here and nowhere else.
 
-    `version` goes into the cache key: bump it whenever the table an adapter produces changes.
+    Every attribute and method the core reads from an adapter is declared here with its default;
+    a subclass overrides only what differs (`benchmark.testing.check_adapter` checks the result).
     """
 
     name: str = "?"
+    """The registered name (the `bench.datasets` entry point's name)."""
     description: str = ""
+    """One line for `bench list`."""
     version: str = "1"
+    """Goes into the cache key: bump it whenever the table (or index) the adapter produces changes."""
     available: bool = True
+    """False when the format cannot be read here (e.g. a missing optional dependency)."""
     unavailable_reason: str = ""
+    """Why it is not available, in one line (shown by the CLI when `available` is False)."""
     needs_data_dir: bool = True
+    """False when the adapter makes its data without a --data-dir (a simulator with a default
+    directory); `bench data compare` then accepts a side without one."""
+    option_names: tuple[str, ...] = ()
+    """The dataset options this adapter reads (`--set KEY=VALUE` with no model prefix): they go into
+    `options` of `files`, `load` and `index`; any other bare key must be a protocol field."""
+    allow_unusable_recordings: bool = False
+    """True when recordings that yield no sample are expected (short scenes by design): the runner
+    then warns about them instead of refusing the data (unless no recording yields a sample)."""
+    prewindowed: bool = False
+    """True when the files hold windowed samples, not tracks (the CS-LSTM .mat layouts): the core
+    then reads them only through `index`, since `load` cannot give a track table."""
 
     @abstractmethod
     def files(self, data_dir: Path, options: dict) -> list[Path]:
-        """The raw files `load` will read, sorted; raise BadInput if there are none."""
+        """The raw files `load` will read, in a fixed order; raise BadInput if there are none."""
 
     @abstractmethod
     def load(self, data_dir: Path, options: dict, progress: bool = True) -> TrackData:
         """Read every file into one validated TrackData."""
+
+    def index(self, data_dir: Path, options: dict, protocol, progress: bool = True):
+        """(TrackArrays, SampleIndex, recordings) of the windowed samples under `protocol` (cached
+        by benchmark.cache). The default windows `load`'s table with benchmark.windowing; formats
+        that bring their own windows (`prewindowed`) override it."""
+        from benchmark.windowing import build_index
+
+        data = self.load(data_dir, options, progress=progress)
+        tracks, index = build_index(data, protocol, progress=progress)
+        return tracks, index, data.recordings
 
     def fingerprint(self, data_dir: Path, options: dict) -> str:
         """Hash of the adapter version, options and the raw files' names, sizes and contents."""

@@ -627,7 +627,7 @@ def _adapter_for(side: Side, flag: str):
     adapter = registry.dataset(side.dataset)
     if not adapter.available:
         raise BenchError(f"dataset '{side.dataset}' is not available: {adapter.unavailable_reason}")
-    valid = tuple(getattr(adapter, "option_names", ()))
+    valid = tuple(adapter.option_names)
     for key in side.options:
         if key not in valid:
             raise BenchError(f"{flag} {key}: not a {side.dataset} option; valid options: {', '.join(valid) or 'none'}")

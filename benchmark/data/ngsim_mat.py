@@ -468,6 +468,7 @@ class NgsimMatAdapter(DatasetAdapter):
                    "splits and labels as given")
     version = "1"
     option_names = ("location",)
+    prewindowed = True
 
     def files(self, data_dir, options):
         root = require_dir(data_dir)
@@ -481,7 +482,8 @@ class NgsimMatAdapter(DatasetAdapter):
                          "or vehicle sizes): they can be run and exported, not loaded as a track table")
 
     def index(self, data_dir, options, protocol, progress=False):
-        """(TrackArrays, SampleIndex, recordings) straight from the files (used by the cache)."""
+        """(TrackArrays, SampleIndex, recordings) straight from the files (the protocol's split and
+        label rules must be 'from-file')."""
         from tqdm import tqdm
 
         paths = self.files(data_dir, options)
