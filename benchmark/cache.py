@@ -11,14 +11,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 
-from benchmark.windowing import SampleIndex, TrackArrays, build_index
+from benchmark.files import atomic_dir, atomic_write
+from benchmark.windowing import SampleIndex, TrackArrays
 
 INDEX_VERSION = "1"
 SCORING_ONLY = {"name", "description", "error_frame", "horizon", "mode", "horizon_steps"}
@@ -60,24 +59,11 @@ def load_or_build(adapter, data_dir, options: dict, protocol, rebuild=False, pro
     directory = cache_root() / "index" / f"{adapter.name}-{key}"
     if directory.is_dir() and not rebuild:
         return _load(directory)
-    if hasattr(adapter, "index"):          # pre-windowed formats (.mat files) bring their own index
-        tracks, index, recordings = adapter.index(data_dir, options, protocol, progress=progress)
-    else:
-        data = adapter.load(data_dir, options, progress=progress)
-        tracks, index = build_index(data, protocol, progress=progress)
-        recordings = data.recordings
+    tracks, index, recordings = adapter.index(data_dir, options, protocol, progress=progress)
     meta = {"key": key, "fingerprint": fingerprint, "rows": int(len(tracks.frame)),
             "recordings": {str(k): v for k, v in recordings.items()}}
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=".building-"))
-    try:
+    with atomic_dir(directory) as tmp:
         _save(tmp, tracks, index, meta)
-        if directory.exists():
-            shutil.rmtree(directory)
-        tmp.rename(directory)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
     return _load(directory)
 
 
@@ -112,13 +98,6 @@ def load_or_build_row_features(cache_dir, tracks: TrackArrays, protocol, spec, r
     if values.shape != expected or values.dtype != np.float32 or not np.isfinite(values).all():
         raise BenchError(f"row features '{spec.name}' built with shape {values.shape} ({values.dtype}); "
                          f"expected {expected} finite float32")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npy")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.save(fh, values)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_write(path) as fh:
+        np.save(fh, values)
     return np.load(path, mmap_mode="r")

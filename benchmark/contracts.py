@@ -236,11 +236,10 @@ class Predictor(ABC):
         return []
 
     def save(self, path: Path) -> None:
-        path = Path(path)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        with open(tmp, "wb") as fh:
+        from benchmark.files import atomic_write
+
+        with atomic_write(path) as fh:
             pickle.dump({"model": self.name, "state": self.get_state()}, fh)
-        tmp.replace(path)
 
     def load(self, path: Path) -> Predictor:
         with open(path, "rb") as fh:

@@ -11,12 +11,12 @@ memory-mapped files batch by batch and the directory is renamed into place when 
 from __future__ import annotations
 
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from benchmark.contracts import Batch, Prediction
+from benchmark.files import replace_dir, temporary_sibling_dir
 
 OPTIONAL = ("lat_probs", "lon_probs")
 EXTRAS = ("step_probs", "point", "attention")
@@ -46,8 +46,7 @@ class PredictionWriter:
 
     def __init__(self, target: Path, n: int):
         self.target, self.n, self.filled, self.files = Path(target), n, 0, {}
-        self.target.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(dir=self.target.parent, prefix=f".{self.target.name}."))
+        self.tmp = temporary_sibling_dir(self.target)
         self.mode_maneuvers = None
 
     def add(self, pred: Prediction, batch: Batch):
@@ -70,9 +69,7 @@ class PredictionWriter:
         self.files.clear()
         if self.mode_maneuvers is not None:
             np.save(self.tmp / "mode_maneuvers.npy", np.asarray(self.mode_maneuvers))
-        if self.target.exists():
-            shutil.rmtree(self.target)
-        self.tmp.rename(self.target)
+        replace_dir(self.tmp, self.target)
 
     def abort(self):
         self.files.clear()

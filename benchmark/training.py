@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 
 from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet, random_fraction
 from benchmark.errors import BenchError
+from benchmark.files import atomic_write
 
 PHASES = ("mse", "nll")
 SCHEDULERS = (None, "cosine-warm-restarts")
@@ -408,9 +409,8 @@ class TorchPredictor(Predictor):
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
         }
-        tmp = path.with_suffix(".tmp")
-        torch.save(blob, tmp)
-        tmp.replace(path)  # atomic: a kill leaves the previous checkpoint or the new one
+        with atomic_write(path) as fh:     # a kill leaves the previous checkpoint or the new one
+            torch.save(blob, fh)
 
     def _resume(self, path, fingerprint, optimizer, scheduler, run) -> int:
         """Restore a checkpoint if one exists; returns the number of epochs already done."""

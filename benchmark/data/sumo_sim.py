@@ -770,13 +770,7 @@ def _check_matches(meta_path: Path, minutes: float, seed: int, version: str) -> 
 
 def _simulate_atomically(directory: Path, minutes: float, seed: int, progress: bool) -> None:
     """Simulate into a sibling temporary directory renamed into place: no half-written dataset."""
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=".simulating-"))
-    try:
+    from benchmark.files import atomic_dir
+
+    with atomic_dir(directory) as tmp:     # an existing `directory` is empty (checked by the caller)
         simulate(tmp, minutes=minutes, seed=seed, progress=progress)
-        if directory.is_dir():
-            directory.rmdir()  # empty (checked by the caller)
-        tmp.rename(directory)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)

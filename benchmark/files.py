@@ -1,0 +1,69 @@
+"""Writing files and directories atomically: a reader, or a run killed half-way, sees the old
+version or the new one, never a half-written one.
+
+Everything is written under a temporary name in the target's own directory (the same file
+system, so the final rename is atomic) and renamed into place only when complete; on an error the
+temporary is removed and the target is left as it was.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_umask()          # what open() would give a new file (mkstemp gives 0600)
+
+
+@contextmanager
+def atomic_write(path, mode: str = "wb") -> Iterator:
+    """An open file (`mode` "wb" or "w") whose contents replace `path` when the block ends without
+    an error. The parent directory is created if needed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.chmod(tmp, _FILE_MODE)
+        with os.fdopen(fd, mode) as fh:
+            yield fh
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def temporary_sibling_dir(path) -> Path:
+    """A new empty directory next to `path` (the parent is created if needed), for `replace_dir`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
+
+
+def replace_dir(tmp: Path, path) -> None:
+    """Move the complete directory `tmp` to `path`, replacing what is there."""
+    path = Path(path)
+    if path.exists():
+        shutil.rmtree(path)
+    Path(tmp).rename(path)
+
+
+@contextmanager
+def atomic_dir(path) -> Iterator[Path]:
+    """A temporary directory to fill; it replaces `path` when the block ends without an error."""
+    tmp = temporary_sibling_dir(path)
+    try:
+        yield tmp
+        replace_dir(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
