@@ -109,6 +109,17 @@ def rmse_from_sums(sq_sum, count):
         return np.sqrt(np.where(count > 0, sq_sum / np.maximum(count, 1), np.nan))
 
 
+def horizon_windows(steps, rule: str) -> list[slice]:
+    """The future steps each horizon covers: 'point' the horizon step itself, 'window' the steps
+    after the previous horizon up to and including this one (the Hasan et al. convention)."""
+    if rule == "point":
+        return [slice(s, s + 1) for s in steps]
+    if rule == "window":
+        bounds = [-1] + list(steps)
+        return [slice(a + 1, b + 1) for a, b in zip(bounds[:-1], bounds[1:])]
+    raise ValueError(f"unknown horizon rule '{rule}'")
+
+
 def at_horizons(per_step, steps, rule: str):
     """Per-step values (T,) -> one value per horizon.
 
@@ -116,12 +127,10 @@ def at_horizons(per_step, steps, rule: str):
     horizon (the Hasan et al. convention, which averages away the end-of-window error).
     """
     per_step = np.asarray(per_step, dtype=np.float64)
+    windows = horizon_windows(steps, rule)
     if rule == "point":
         return per_step[list(steps)]
-    if rule == "window":
-        bounds = [-1] + list(steps)
-        return np.array([np.nanmean(per_step[a + 1:b + 1]) for a, b in zip(bounds[:-1], bounds[1:])])
-    raise ValueError(f"unknown horizon rule '{rule}'")
+    return np.array([np.nanmean(per_step[window]) for window in windows])
 
 
 def resample_weights(rng, groups):

@@ -89,8 +89,7 @@ def summarise_group(s: SampleScores, protocol: Protocol, n_boot: int, seed: int)
     low, high = metrics.bootstrap_rmse(s.sq, s.mask, steps, rule, n_boot, seed, groups=s.vehicle)
     n = len(s.sq)
     out = {
-        "n": [int(count[k]) for k in steps] if rule == "point" else
-             [int(count[a + 1:b + 1].min()) for a, b in zip([-1] + list(steps)[:-1], steps)],
+        "n": [int(count[window].min()) for window in metrics.horizon_windows(steps, rule)],
         "n_samples": n,
         "rmse_m": _clean(metrics.at_horizons(metrics.rmse_from_sums(sq_sum, count), steps, rule)),
         "rmse_ci95": [_clean(low), _clean(high)],        # cluster bootstrap over vehicles
