@@ -23,6 +23,11 @@ def parse_sets(pairs) -> dict:
     return out
 
 
+def no_results(runs) -> BenchError:
+    """The error of a command that reads stored results from a directory holding none."""
+    return BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+
+
 def check_device(device: str):
     if device.startswith("cuda"):
         import torch
@@ -77,7 +82,7 @@ def cmd_leaderboard(args):
         raise BenchError(f"{runs}: no such directory (expected stored results from `bench run`)")
     results = load_results(runs)
     if not results:
-        raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+        raise no_results(runs)
     for path in write_leaderboards(results, Path(args.out)):
         print(path)
 
@@ -90,7 +95,7 @@ def cmd_audit(args):
     runs = Path(args.runs)
     results = load_results(runs) if runs.is_dir() else []
     if not results:
-        raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+        raise no_results(runs)
     out = Path(args.out or runs)
     out.mkdir(parents=True, exist_ok=True)
     for key, group in group_results(results).items():
@@ -112,7 +117,7 @@ def cmd_rescore(args):
     runs = Path(args.runs)
     paths = sorted(runs.glob("*.json")) if runs.is_dir() else []
     if not paths:
-        raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+        raise no_results(runs)
     for path in paths:
         rescore_file(path, n_boot=args.bootstrap)
         print(f"rescored {path}")
@@ -145,7 +150,7 @@ def cmd_plot(args):
         runs = Path(args.runs)
         results = load_results(runs) if runs.is_dir() else []
         if not results:
-            raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+            raise no_results(runs)
         for key, group in group_results(results).items():
             if args.kind == "rmse":
                 written += plots.plot_rmse(group, out / f"rmse__{group_basename(key)}", split=args.split)
