@@ -54,7 +54,10 @@ from bat import graph
 from benchmark.training import NetOutput, TensorBatch
 
 NUM_BEHAVIOUR_FEATURES = 9      # degree, closeness, eigenvector, BLE x3, BIE x3 (bat.graph)
-RHO_LIMIT = 0.99                # keeps 1 - rho^2 away from 0 in float32
+# BAT's own bound on |rho| (rho = RHO_BOUND * tanh): keeps 1 - rho^2 away from 0 in float32. It is
+# tighter than benchmark.training.RHO_LIMIT (the shared head of the CS-LSTM family) and kept apart
+# from it: BAT's trained outputs depend on it, so making them one value is a modelling change.
+RHO_BOUND = 0.99
 
 
 @dataclass(frozen=True)
@@ -329,7 +332,7 @@ class BATNetwork(nn.Module):
         return {
             "mu": unit * raw[..., :2],
             "sigma": unit * torch.exp(raw[..., 2:4].clamp(-9.0, 5.0)),
-            "rho": RHO_LIMIT * torch.tanh(raw[..., 4]),
+            "rho": RHO_BOUND * torch.tanh(raw[..., 4]),
             "log_probs": log_probs,
             "lat_logits": lat_logits,
             "lon_logits": lon_logits,
