@@ -4,7 +4,8 @@
 Layout of `<result>.preds/`: ids (N, 3) int64; lat, lon (N,) int64; subset (N,) int8;
 fut (N, T, 2), fut_mask (N, T); hist (N, H, 2); nbr_pos (N, G, 2) neighbour positions at t and
 nbr_mask (N, G); mu, sigma (N, K, T, 2), rho (N, K, T), probs (N, K) float32; optional
-lat_probs, lon_probs, step_probs, point, attention; mode_maneuvers (K, 2). Arrays are streamed to
+lat_probs, lon_probs; every array of Prediction.extras under its own name (step_probs, point,
+attention, filtered_probs, ...); mode_maneuvers (K, 2). Arrays are streamed to
 memory-mapped files batch by batch and the directory is renamed into place when complete.
 """
 
@@ -16,10 +17,13 @@ from pathlib import Path
 import numpy as np
 
 from benchmark.contracts import Batch, Prediction
+from benchmark.errors import BenchError
 from benchmark.files import replace_dir, temporary_sibling_dir
 
 OPTIONAL = ("lat_probs", "lon_probs")
-EXTRAS = ("step_probs", "point", "attention")
+# the arrays that are not a model's extras: every other array of a directory is one
+STORED = ("ids", "lat", "lon", "subset", "fut", "fut_mask", "hist", "nbr_pos", "nbr_mask", "mu", "sigma", "rho",
+          "probs", *OPTIONAL, "mode_maneuvers")
 
 
 def preds_dir(result_json: Path) -> Path:
@@ -34,9 +38,10 @@ def _arrays(pred: Prediction, batch: Batch) -> dict:
     for name in OPTIONAL:
         if getattr(pred, name) is not None:
             out[name] = getattr(pred, name)
-    for name in EXTRAS:
-        if name in pred.extras:
-            out[name] = pred.extras[name]
+    for name, value in pred.extras.items():
+        if name in STORED:
+            raise BenchError(f"a model returned an extra named '{name}', the name of a stored array; rename it")
+        out[name] = value
     return {k: (np.asarray(v, np.float32) if np.asarray(v).dtype.kind == "f" else np.asarray(v))
             for k, v in out.items()}
 
@@ -82,7 +87,7 @@ def load_predictions(directory: Path) -> dict:
 
 
 def as_prediction(arrays: dict, rows=slice(None)) -> Prediction:
-    extras = {k: np.asarray(arrays[k][rows]) for k in EXTRAS if k in arrays}
+    extras = {k: np.asarray(arrays[k][rows]) for k in arrays if k not in STORED}
     return Prediction(*(np.asarray(arrays[k][rows], np.float64) for k in ("mu", "sigma", "rho", "probs")),
                       lat_probs=np.asarray(arrays["lat_probs"][rows]) if "lat_probs" in arrays else None,
                       lon_probs=np.asarray(arrays["lon_probs"][rows]) if "lon_probs" in arrays else None,
