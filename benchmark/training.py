@@ -37,6 +37,7 @@ from tqdm.auto import tqdm
 from benchmark import converge
 from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet, random_fraction
 from benchmark.errors import BenchError
+from benchmark.files import atomic_write
 
 PHASES = ("mse", "nll")
 PROFILES = ("quick", "paper", "converge")
@@ -463,9 +464,8 @@ class TorchPredictor(Predictor):
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "converge_state": converge_state,
         }
-        tmp = path.with_suffix(".tmp")
-        torch.save(blob, tmp)
-        tmp.replace(path)  # atomic: a kill leaves the previous checkpoint or the new one
+        with atomic_write(path) as fh:     # a kill leaves the previous checkpoint or the new one
+            torch.save(blob, fh)
 
     def _resume(self, path, fingerprint, optimizer, scheduler, run) -> int:
         """Restore a checkpoint if one exists; returns the number of epochs already done."""
