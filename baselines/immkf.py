@@ -66,7 +66,6 @@ The fitted values are predictive, not physical, noise levels: the objective only
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
@@ -555,70 +554,3 @@ class IMMKF(Predictor):
         self.params = IMMParams.from_dict(state["params"])
         self.settings = dict(state["settings"])
         self.fit_report = dict(state["fit_report"])
-
-
-# ----------------------------------------------------------------------------- filterpy reference
-
-def filterpy_imm(system: IMMSystem, z0: np.ndarray):
-    """A filterpy IMMEstimator with the matrices of `system`, its prior set at z0 (2,)."""
-    from filterpy.kalman import IMMEstimator, KalmanFilter
-
-    filters = []
-    for F, Q in zip(system.F, system.Q, strict=True):
-        kf = KalmanFilter(dim_x=STATE_DIM, dim_z=2)
-        kf.F, kf.Q, kf.H, kf.R = F.copy(), Q.copy(), system.H.copy(), system.R.copy()
-        kf.x = (z0 @ system.H + system.prior_offset).reshape(-1, 1)
-        kf.P = system.P0.copy()
-        filters.append(kf)
-    return IMMEstimator(filters, system.init_probs.copy(), system.M.copy())
-
-
-def filterpy_imm_filter(z: np.ndarray, system: IMMSystem) -> dict:
-    """Per-sample reference: filterpy IMM over one track z (H, 2); arrays after each update.
-
-    Returns x_imm (H, 6), P_imm (H, 6, 6), mu (H, K), x_models (H, K, 6), P_models (H, K, 6, 6).
-    """
-    imm = filterpy_imm(system, z[0])
-    out = {name: [] for name in ("x_imm", "P_imm", "mu", "x_models", "P_models")}
-    for h, z_h in enumerate(z):
-        if h > 0:
-            imm.predict()
-        imm.update(z_h.reshape(2, 1))
-        out["x_imm"].append(imm.x_post.ravel().copy())
-        out["P_imm"].append(imm.P_post.copy())
-        out["mu"].append(imm.mu.copy())
-        out["x_models"].append(np.stack([f.x.ravel() for f in imm.filters]))
-        out["P_models"].append(np.stack([f.P for f in imm.filters]))
-    return {name: np.stack(values) for name, values in out.items()}
-
-
-def immkf_perf_figures(n_samples: int = 4000, seed: int = 0, loop_samples: int = 100,
-                       repeats: int = 3) -> list[dict]:
-    """Filtering speed of the batched IMM vs a per-sample filterpy IMMEstimator loop.
-
-    Both filter the same synthetic histories (benchmark.testing.synthetic_batch, 16 points) with
-    the same default matrices. The batched filter runs on all `n_samples` (best of `repeats`);
-    the filterpy loop (one new IMMEstimator per sample, 1 update + 15 predict/update) runs on the
-    first `loop_samples` of them and its rate is scaled per sample. Forecasting is not timed.
-    """
-    from benchmark.protocol import Protocol
-    from benchmark.testing import synthetic_batch
-
-    protocol = Protocol()
-    hist = synthetic_batch(n_samples, protocol, seed).hist.astype(np.float64)
-    system = build_system(IMMParams(), protocol.dt)
-    batched_s = min(_timed(lambda: imm_filter(hist, system)) for _ in range(repeats))
-    subset = hist[:min(loop_samples, n_samples)]
-    loop_s = _timed(lambda: [filterpy_imm_filter(track, system) for track in subset])
-    batched_rate, loop_rate = n_samples / batched_s, len(subset) / loop_s
-    return [{"name": f"immkf batched IMM filter ({n_samples} samples x 16 points)",
-             "value": batched_rate, "unit": "samples/s",
-             "baseline": loop_rate, "ratio": batched_rate / loop_rate,
-             "note": f"baseline: per-sample filterpy IMMEstimator loop on {len(subset)} of the "
-                     f"samples, scaled per sample; goal ratio >= 50"}]
-
-
-def _timed(run) -> float:
-    start = time.perf_counter()
-    run()
-    return time.perf_counter() - start

@@ -26,6 +26,8 @@ from bat.graph import (
     behaviour_features,
     time_derivatives,
 )
+from benchmark.perf import Figure, PerfSettings
+from benchmark.perf_tools import best_time
 from benchmark.protocol import Protocol, get_protocol
 from benchmark.testing import synthetic_batch
 
@@ -38,8 +40,8 @@ LOOP_FLAVOURS = {
 
 
 def graph_perf_figures(n_samples: int = 512, seed: int = 0, loop_samples: int = 16,
-                       radius_m: float = DEFAULT_RADIUS_M, protocol: Protocol = DEO2018) -> list[dict]:
-    """Timings (microseconds per sample) and agreement of batched vs networkx, one dict per figure.
+                       radius_m: float = DEFAULT_RADIUS_M, protocol: Protocol = DEO2018) -> list[Figure]:
+    """Timings (microseconds per sample) and agreement of batched vs networkx, one Figure each.
 
     Timing entries {"name", "value", "unit", "baseline", "ratio"}: value = batched time, baseline =
     loop time, ratio = baseline / value (the speed-up), for both closeness modes and both loop
@@ -51,7 +53,7 @@ def graph_perf_figures(n_samples: int = 512, seed: int = 0, loop_samples: int = 
     loop_pos, loop_present = pos[:loop_samples], present[:loop_samples]
     figures = []
     for closeness in ("local", "component"):
-        batched_s = _best_time(functools.partial(behaviour_features, pos, present, radius_m, protocol.dt,
+        batched_s = best_time(functools.partial(behaviour_features, pos, present, radius_m, protocol.dt,
                                                  closeness))
         batched_us = 1e6 * batched_s / len(pos)
         batched = behaviour_features(loop_pos, loop_present, radius_m, protocol.dt, closeness)
@@ -60,17 +62,18 @@ def graph_perf_figures(n_samples: int = 512, seed: int = 0, loop_samples: int = 
             reference = networkx_features(loop_pos, loop_present, radius_m, protocol.dt, closeness, eigen)
             loop_us = 1e6 * (time.perf_counter() - start) / len(loop_pos)
             label = f"BAT graph features ({closeness} closeness) vs {loop_label}"
-            figures.append({
-                "name": f"{label}: batched numpy on {len(pos)} samples, loop timed on {len(loop_pos)} "
-                        "samples, both per sample",
-                "value": batched_us, "unit": "us/sample", "baseline": loop_us, "ratio": loop_us / batched_us,
-            })
+            figures.append(Figure(
+                f"{label}: batched numpy on {len(pos)} samples, loop timed on {len(loop_pos)} samples, both "
+                "per sample", batched_us, "us/sample", baseline=loop_us, ratio=loop_us / batched_us))
             error = np.abs(batched.astype(np.float64) - reference) / np.maximum(1.0, np.abs(reference))
-            figures.append({
-                "name": f"{label}: max |batched - loop| / max(1, |loop|) over {len(loop_pos)} samples",
-                "value": float(error.max()), "unit": "relative",
-            })
+            figures.append(Figure(f"{label}: max |batched - loop| / max(1, |loop|) over {len(loop_pos)} samples",
+                                  float(error.max()), "relative"))
     return figures
+
+
+def graph_perf(settings: PerfSettings) -> list[Figure]:
+    """The `graph` group of `bench perf`."""
+    return graph_perf_figures(seed=settings.seed)
 
 
 def perf_inputs(n_samples: int, seed: int, protocol: Protocol = DEO2018) -> tuple[np.ndarray, np.ndarray]:
@@ -142,13 +145,3 @@ def _eigenvector(graph, n_nodes, eigen):
         nodes = list(linked)
         values[nodes] = _principal_projection(nx.to_numpy_array(linked, nodelist=nodes)[None])[0]
     return values
-
-
-def _best_time(run, repeats: int = 3) -> float:
-    """Smallest wall time of `repeats` calls, seconds (on a shared machine the minimum is the least noisy)."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return min(times)

@@ -179,14 +179,9 @@ def cmd_plot(args):
 def cmd_perf(args):
     from benchmark.perf import run_perf
 
-    for fig in run_perf(rows=args.rows, only=args.only):
-        if args.json:
-            print(json.dumps(fig), flush=True)
-        else:
-            extra = ""
-            if fig.get("ratio") is not None:
-                extra = f"  (baseline {fig['baseline']:.4g}, ratio {fig['ratio']:.1f}x)"
-            print(f"{fig['name']}: {fig['value']:.4g} {fig['unit']}{extra}", flush=True)
+    check_device(args.device)
+    for fig in run_perf(rows=args.rows, only=args.only, device=args.device):
+        print(json.dumps(fig.to_dict()) if args.json else fig.text(), flush=True)
 
 
 def cmd_data(args):
@@ -294,7 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
     pf = sub.add_parser("perf", help="performance figures, one per line")
     pf.add_argument("--json", action="store_true")
     pf.add_argument("--rows", type=int, default=1_000_000, help="raw rows of the generated indexing input")
-    pf.add_argument("--only", help="comma-separated figure groups (core, immkf, graph, neural, bat)")
+    pf.add_argument("--only", help="comma-separated figure groups: entry-point names of the bench.perf group "
+                                   "(built in: core, immkf, neural, graph, bat)")
+    pf.add_argument("--device", default="cpu", help="torch device of the model groups: cpu | cuda[:N]")
     pf.set_defaults(func=cmd_perf)
 
     d = sub.add_parser("data", help="dataset tools")

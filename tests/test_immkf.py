@@ -19,10 +19,10 @@ from baselines.immkf import (
     forecast_nll,
     imm_filter,
     imm_forecast,
-    immkf_perf_figures,
     mixture_log_density,
     moment_priors,
 )
+from baselines.perf import immkf_perf_figures
 from benchmark.contracts import FitContext
 from benchmark.errors import BenchError
 from benchmark.protocol import Protocol

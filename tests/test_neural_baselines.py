@@ -15,10 +15,10 @@ from baselines.cslstm import (
     maneuver_modes,
     social_tensor,
 )
-from baselines.neural_perf import neural_perf_figures
 from baselines.slstm import SLSTM
 from benchmark.contracts import ArraySampleSet, FitContext
 from benchmark.errors import BenchError
+from benchmark.perf_tools import neural_perf_figures
 from benchmark.protocol import Protocol
 from benchmark.testing import synthetic_batch, synthetic_split
 from benchmark.training import TensorBatch

@@ -1,0 +1,127 @@
+"""The baselines' figures for `bench perf` (entry points `immkf` and `neural` of `bench.perf`).
+
+immkf: the batched IMM filter against a per-sample filterpy `IMMEstimator` loop (the filterpy
+oracle is here too; tests/test_immkf.py builds its own, independent one).
+neural: S-LSTM, CS-LSTM and CS-LSTM(M) training and inference samples/s on the same synthetic
+batches; for each, the prefetched training loop on real batches of a generated dataset (share of
+the step spent waiting for data, gather rate alone); CS-LSTM's end-to-end training rate against the
+reference implementation's (a stated constant, see REFERENCE_CSLSTM_TRAIN_RATE).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from baselines.immkf import STATE_DIM, IMMParams, IMMSystem, build_system, imm_filter
+from benchmark.perf import Figure, PerfSettings
+
+# The reference CS-LSTM code (Deo & Trivedi 2018) with its own per-sample `Dataset` loader and
+# train loop, measured by hand on an idle 2-core machine: about 1,400 samples/s (issue 10).
+# A stated figure, not measured by `bench perf`.
+REFERENCE_CSLSTM_TRAIN_RATE = 1400.0
+REFERENCE_SOURCE = ("reference CS-LSTM implementation (own per-sample Dataset loader and train loop), "
+                    "1,400 samples/s measured by hand on an idle 2-core machine (issue 10), not by this run")
+
+
+# ----------------------------------------------------------------------------- filterpy reference
+
+def filterpy_imm(system: IMMSystem, z0: np.ndarray):
+    """A filterpy IMMEstimator with the matrices of `system`, its prior set at z0 (2,)."""
+    from filterpy.kalman import IMMEstimator, KalmanFilter
+
+    filters = []
+    for F, Q in zip(system.F, system.Q, strict=True):
+        kf = KalmanFilter(dim_x=STATE_DIM, dim_z=2)
+        kf.F, kf.Q, kf.H, kf.R = F.copy(), Q.copy(), system.H.copy(), system.R.copy()
+        kf.x = (z0 @ system.H + system.prior_offset).reshape(-1, 1)
+        kf.P = system.P0.copy()
+        filters.append(kf)
+    return IMMEstimator(filters, system.init_probs.copy(), system.M.copy())
+
+
+def filterpy_imm_filter(z: np.ndarray, system: IMMSystem) -> dict:
+    """Per-sample reference: filterpy IMM over one track z (H, 2); arrays after each update.
+
+    Returns x_imm (H, 6), P_imm (H, 6, 6), mu (H, K), x_models (H, K, 6), P_models (H, K, 6, 6).
+    """
+    imm = filterpy_imm(system, z[0])
+    out = {name: [] for name in ("x_imm", "P_imm", "mu", "x_models", "P_models")}
+    for h, z_h in enumerate(z):
+        if h > 0:
+            imm.predict()
+        imm.update(z_h.reshape(2, 1))
+        out["x_imm"].append(imm.x_post.ravel().copy())
+        out["P_imm"].append(imm.P_post.copy())
+        out["mu"].append(imm.mu.copy())
+        out["x_models"].append(np.stack([f.x.ravel() for f in imm.filters]))
+        out["P_models"].append(np.stack([f.P for f in imm.filters]))
+    return {name: np.stack(values) for name, values in out.items()}
+
+
+def immkf_perf_figures(n_samples: int = 4000, seed: int = 0, loop_samples: int = 100,
+                       repeats: int = 3) -> list[Figure]:
+    """Filtering speed of the batched IMM vs a per-sample filterpy IMMEstimator loop.
+
+    Both filter the same synthetic histories (benchmark.testing.synthetic_batch, 16 points) with
+    the same default matrices. The batched filter runs on all `n_samples` (best of `repeats`);
+    the filterpy loop (one new IMMEstimator per sample, 1 update + 15 predict/update) runs on the
+    first `loop_samples` of them and its rate is scaled per sample. Forecasting is not timed.
+    """
+    from benchmark.protocol import Protocol
+    from benchmark.testing import synthetic_batch
+
+    protocol = Protocol()
+    hist = synthetic_batch(n_samples, protocol, seed).hist.astype(np.float64)
+    system = build_system(IMMParams(), protocol.dt)
+    batched_s = min(_timed(lambda: imm_filter(hist, system)) for _ in range(repeats))
+    subset = hist[:min(loop_samples, n_samples)]
+    loop_s = _timed(lambda: [filterpy_imm_filter(track, system) for track in subset])
+    batched_rate, loop_rate = n_samples / batched_s, len(subset) / loop_s
+    return [Figure(f"immkf batched IMM filter ({n_samples} samples x 16 points)", batched_rate, "samples/s",
+                   baseline=loop_rate, ratio=batched_rate / loop_rate,
+                   note=f"baseline: per-sample filterpy IMMEstimator loop on {len(subset)} of the "
+                        f"samples, scaled per sample; goal ratio >= 50")]
+
+
+def _timed(run) -> float:
+    start = time.perf_counter()
+    run()
+    return time.perf_counter() - start
+
+
+def immkf_perf(settings: PerfSettings) -> list[Figure]:
+    """The `immkf` group."""
+    return immkf_perf_figures(seed=settings.seed)
+
+
+# ----------------------------------------------------------------------------- neural baselines
+
+def baseline_perf_figures(n_samples: int = 1024, seed: int = 0, **kwargs) -> list[Figure]:
+    """Training and inference samples/s of S-LSTM, CS-LSTM and CS-LSTM(M) on the same batches."""
+    from baselines.cslstm import CSLSTM, CSLSTMManeuver
+    from baselines.slstm import SLSTM
+    from benchmark.perf_tools import neural_perf_figures
+
+    return neural_perf_figures([SLSTM, CSLSTM, CSLSTMManeuver], n_samples=n_samples, seed=seed, **kwargs)
+
+
+def neural_perf(settings: PerfSettings, n_batches: int = 60) -> list[Figure]:
+    """The `neural` group: synthetic-batch rates, then the prefetched pipeline on generated data."""
+    from baselines.cslstm import CSLSTM, CSLSTMManeuver
+    from baselines.slstm import SLSTM
+    from benchmark.perf_tools import generated_split, pipeline_figures, pipeline_run
+
+    figures = baseline_perf_figures(seed=settings.seed, device=settings.device)
+    data, label = generated_split(seed=settings.seed)
+    for cls in (SLSTM, CSLSTM, CSLSTMManeuver):
+        run = pipeline_run(cls, data, n_batches, settings.seed, settings.device)
+        figures += pipeline_figures(cls, run, label)
+        if cls is CSLSTM:
+            rate = run["end_to_end"]
+            figures.append(Figure(f"cslstm end-to-end training (gather + step, quick-profile batches of {label}, "
+                                  "vs the reference implementation)", rate, "samples/s",
+                                  baseline=REFERENCE_CSLSTM_TRAIN_RATE, ratio=rate / REFERENCE_CSLSTM_TRAIN_RATE,
+                                  note=f"baseline: {REFERENCE_SOURCE}; goal ratio >= 1.5"))
+    return figures

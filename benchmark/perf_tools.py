@@ -1,0 +1,179 @@
+"""Generic timing of torch models for `bench perf` groups (any `TorchPredictor` subclass).
+
+`neural_perf_figures`: training and inference throughput on the same synthetic batches
+(benchmark.testing.synthetic_batch, 30 % of grid cells occupied), with the model's quick-profile
+batch size and published layer sizes unless `options` say otherwise. Batches are converted to
+tensors before the training clock starts, so the training figure is network compute (forward,
+loss, backward, clipping, Adam step); the inference figure times `predict` on numpy batches,
+conversions included.
+
+`pipeline_figures`: the training loop as `TorchPredictor` runs it on real batches of a windowed
+split (gather -> tensors in the background prefetch thread, step in the caller): end-to-end
+samples/s, the share of the step spent waiting for data and the gather rate alone.
+"""
+
+from __future__ import annotations
+
+import time
+from itertools import islice
+
+import numpy as np
+import torch
+
+from benchmark.contracts import FitContext, SampleSet
+from benchmark.errors import BenchError
+from benchmark.perf import Figure
+from benchmark.prefetch import Prefetcher
+from benchmark.protocol import Protocol
+from benchmark.testing import synthetic_split
+from benchmark.training import TensorBatch, TorchPredictor
+
+
+def make_model(cls, protocol: Protocol, device: str = "cpu", seed: int = 0,
+               options: dict | None = None) -> TorchPredictor:
+    """A quick-profile instance of the TorchPredictor subclass `cls`, its network built and seeded."""
+    if not (isinstance(cls, type) and issubclass(cls, TorchPredictor)):
+        raise BenchError(f"{getattr(cls, '__name__', cls)} is not a TorchPredictor; these timers time torch "
+                         "models only")
+    context = FitContext(protocol, profile="quick", device=device, seed=seed, progress=False,
+                         options=dict(options or {}))
+    model = cls(context)
+    torch.manual_seed(seed)
+    model.network = model.build_network().to(model.device)
+    return model
+
+
+def neural_perf_figures(model_classes, n_samples: int = 1024, seed: int = 0, protocol: Protocol | None = None,
+                        device: str = "cpu", options: dict | None = None) -> list[Figure]:
+    """Figures "<name> training" and "<name> inference" (samples/s) for each TorchPredictor class."""
+    if n_samples < 1:
+        raise BenchError(f"n_samples must be >= 1, got {n_samples}")
+    protocol = protocol or Protocol()
+    data = synthetic_split(n_samples, protocol, seed)
+    figures = []
+    for cls in model_classes:
+        model = make_model(cls, protocol, device, seed, options)
+        train_rate, infer_rate = _throughput(model, data)
+        figures.append(Figure(f"{cls.name} training", train_rate, "samples/s"))
+        figures.append(Figure(f"{cls.name} inference", infer_rate, "samples/s"))
+    return figures
+
+
+def _throughput(model: TorchPredictor, data) -> tuple[float, float]:
+    """(training, inference) samples per second of one model over every batch of `data`."""
+    hp = model.settings()
+    optimizer = torch.optim.Adam(model.network.parameters(), lr=hp["lr"])
+    batches = list(data.batches(hp["batch_size"]))
+    tensors = [TensorBatch.from_batch(b, model.device) for b in batches]
+    model.network.train()
+    model.train_step(tensors[0], optimizer, "nll", hp["grad_clip"])        # warm-up, not timed
+    started = time.perf_counter()
+    for inputs in tensors:
+        model.train_step(inputs, optimizer, "nll", hp["grad_clip"])
+    synchronise(model.device)
+    train_seconds = time.perf_counter() - started
+    model.predict(batches[0])                                               # warm-up, not timed
+    started = time.perf_counter()
+    for batch in batches:
+        model.predict(batch)
+    infer_seconds = time.perf_counter() - started
+    return len(data) / train_seconds, len(data) / infer_seconds
+
+
+def synchronise(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def best_time(run, repeats: int = 3) -> float:
+    """Smallest wall time of `repeats` calls, seconds (on a shared machine the minimum is the least noisy)."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def gather_rate(data: SampleSet, batch_size: int, n_batches: int, seed: int = 0) -> float:
+    """Samples/s of gathering shuffled batches and turning them into CPU tensors (no model)."""
+    rng = np.random.default_rng(seed)
+    batches = data.batches(batch_size, shuffle=True, rng=rng)
+    started = time.perf_counter()
+    count = 0
+    for batch in islice(batches, n_batches):
+        count += len(TensorBatch.from_batch(batch))
+    return count / (time.perf_counter() - started)
+
+
+def training_pipeline(model: TorchPredictor, data: SampleSet, n_batches: int, seed: int = 0) -> dict:
+    """Time `n_batches` shuffled training steps fed by the prefetch thread, as `fit` runs them.
+
+    Returns {"samples", "seconds", "waited"}: samples trained, wall seconds of the loop, seconds
+    the loop spent blocked on the queue. One warm-up step runs first, untimed.
+    """
+    hp = model.settings()
+    optimizer = torch.optim.Adam(model.network.parameters(), lr=hp["lr"])
+    model.network.train()
+    rng = np.random.default_rng(seed)
+    batches = data.batches(hp["batch_size"], shuffle=True, rng=rng)
+    feed = Prefetcher(islice(batches, n_batches + 1), TensorBatch.from_batch, model.device)
+    iterator = iter(feed)
+    model.train_step(next(iterator), optimizer, "nll", hp["grad_clip"])     # warm-up, not timed
+    waited_before = feed.waited
+    samples = 0
+    started = time.perf_counter()
+    for inputs in iterator:
+        model.train_step(inputs, optimizer, "nll", hp["grad_clip"])
+        samples += len(inputs)
+    synchronise(model.device)
+    seconds = time.perf_counter() - started
+    return {"samples": samples, "seconds": seconds, "waited": feed.waited - waited_before}
+
+
+def generated_split(rows: int = 150_000, seed: int = 0, protocol: Protocol | None = None):
+    """(train split, label): the training samples of `rows` generated raw rows
+    (`benchmark.perf.synthetic_tracks`, windowed by `build_index`): real batches, as `fit` sees them."""
+    from benchmark.perf import synthetic_tracks
+    from benchmark.windowing import build_index, split_sets
+
+    protocol = protocol or Protocol()
+    tracks, index = build_index(synthetic_tracks(rows, seed), protocol)
+    train = split_sets(tracks, index, protocol)["train"]
+    return train, f"{len(train):,} training samples of {len(tracks.frame):,} generated rows"
+
+
+def with_model_features(model: TorchPredictor, data):
+    """`data` with the row features `model` declares attached (built here, not cached)."""
+    specs = model.row_feature_specs()
+    if not specs:
+        return data
+    return data.with_row_features({spec.name: spec.build(data.tracks, data.protocol, False) for spec in specs})
+
+
+def pipeline_run(cls, data, n_batches: int = 60, seed: int = 0, device: str = "cpu",
+                 options: dict | None = None) -> dict:
+    """One model's prefetched training loop on `data` (a windowed split) and its gather rate alone:
+    {"end_to_end", "wait_share", "gather"} (samples/s, fraction, samples/s)."""
+    model = make_model(cls, data.protocol, device, seed, options)
+    data = with_model_features(model, data)
+    batch_size = model.settings()["batch_size"]
+    if len(data) < batch_size * (n_batches + 1):
+        raise BenchError(f"{len(data)} samples are too few for {n_batches + 1} batches of {batch_size}")
+    run = training_pipeline(model, data, n_batches, seed)
+    return {"end_to_end": run["samples"] / run["seconds"], "wait_share": run["waited"] / run["seconds"],
+            "gather": gather_rate(data, batch_size, n_batches, seed)}
+
+
+def pipeline_figures(cls, run: dict, data_label: str) -> list[Figure]:
+    """"<name> data wait share of a training step" (%) and "<name> batch gathering alone" (samples/s)
+    from a `pipeline_run` result."""
+    return [
+        Figure(f"{cls.name} data wait share of a training step (prefetch thread, {data_label})",
+               100 * run["wait_share"], "%", note="goal on a CPU: < 10 %"),
+        Figure(f"{cls.name} batch gathering alone (gather + tensors, one thread, {data_label})", run["gather"],
+               "samples/s", baseline=run["end_to_end"], ratio=run["gather"] / run["end_to_end"],
+               note=f"baseline: {cls.name} end-to-end training; one gather thread feeds at most "
+                    f"{run['gather']:.0f} samples/s, so a device (GPU) training faster than that would "
+                    "wait for data"),
+    ]

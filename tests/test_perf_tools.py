@@ -1,0 +1,81 @@
+"""The prefetch thread and the generic torch timers of `bench perf`."""
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from benchmark.perf import Figure
+from benchmark.perf_tools import generated_split, pipeline_figures, pipeline_run
+from benchmark.prefetch import Prefetcher, pin
+from benchmark.testing import synthetic_batch
+from benchmark.training import TensorBatch
+
+
+def test_prefetch_keeps_the_order_and_converts_in_the_thread():
+    threads = []
+
+    def convert(item):
+        threads.append(threading.current_thread().name)
+        return item * 10
+
+    feed = Prefetcher(iter(range(7)), convert, depth=2)
+    assert list(feed) == [0, 10, 20, 30, 40, 50, 60]
+    assert set(threads) == {"batch-prefetch"} and feed.items == 7 and feed.waited >= 0
+
+
+def test_prefetch_raises_the_thread_error_at_its_item():
+    def batches():
+        yield 1
+        raise ValueError("broken gather")
+
+    seen = []
+    with pytest.raises(ValueError, match="broken gather"):
+        for item in Prefetcher(batches()):
+            seen.append(item)
+    assert seen == [1]
+
+
+def test_leaving_early_stops_the_thread():
+    produced = []
+
+    def batches():
+        for i in range(1000):
+            produced.append(i)
+            yield i
+
+    for item in Prefetcher(batches(), depth=1):
+        if item == 2:
+            break
+    assert len(produced) <= 6
+    assert not [t for t in threading.enumerate() if t.name == "batch-prefetch"]
+
+
+def test_pin_walks_a_tensor_batch_and_keeps_its_values(monkeypatch):
+    pinned = []
+
+    def fake_pin(self):                   # pinning needs a CUDA driver: count the calls instead
+        pinned.append(tuple(self.shape))
+        return self.clone()
+
+    monkeypatch.setattr(torch.Tensor, "pin_memory", fake_pin)
+    batch = synthetic_batch(4)
+    batch.row_features = {"f": np.ones((4, 40, 16, 3), np.float32)}
+    inputs = TensorBatch.from_batch(batch)
+    out = pin(inputs)
+    assert isinstance(out, TensorBatch) and torch.equal(out.hist, inputs.hist)
+    assert len(pinned) == 8 and (4, 40, 16, 3) in pinned
+
+
+def test_pipeline_run_reports_wait_share_and_rates():
+    from baselines.cslstm import CSLSTM
+
+    data, label = generated_split(rows=12_000)
+    run = pipeline_run(CSLSTM, data, n_batches=1, options={"hidden_scale": 0.25, "batch_size": "8"})
+    assert 0 <= run["wait_share"] < 1 and run["end_to_end"] > 0 and run["gather"] > 0
+    figures = pipeline_figures(CSLSTM, run, label)
+    assert all(isinstance(f, Figure) for f in figures)
+    assert [f.unit for f in figures] == ["%", "samples/s"]
+    assert figures[1].ratio == pytest.approx(run["gather"] / run["end_to_end"])
+    assert np.isfinite([f.value for f in figures]).all()
