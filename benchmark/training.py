@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 
 from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet, random_fraction
 from benchmark.errors import BenchError
+from benchmark.prefetch import prefetch
 
 PHASES = ("mse", "nll")
 SCHEDULERS = (None, "cosine-warm-restarts")
@@ -337,12 +338,13 @@ class TorchPredictor(Predictor):
         self.network.train()
         rng = np.random.default_rng([self.context.seed, epoch])
         n_batches = _batch_count(len(train), hp["batch_size"], hp["max_train_batches"])
-        batches = train.batches(hp["batch_size"], shuffle=True, rng=rng)
+        batches = prefetch(islice(train.batches(hp["batch_size"], shuffle=True, rng=rng), n_batches),
+                           TensorBatch.from_batch, self.device)    # gathered ahead in a background thread
         bar = tqdm(total=n_batches, desc=f"{self.name} epoch {epoch + 1}/{hp['epochs']} {phase}",
                    disable=not self.context.progress, leave=False, unit="batch")
         total, count = 0.0, 0
-        for i, batch in enumerate(islice(batches, n_batches)):
-            loss = self.train_step(TensorBatch.from_batch(batch, self.device), optimizer, phase, hp["grad_clip"])
+        for i, batch in enumerate(batches):
+            loss = self.train_step(batch, optimizer, phase, hp["grad_clip"])
             if scheduler is not None:
                 scheduler.step(epoch + (i + 1) / n_batches)
             total, count = total + loss * len(batch), count + len(batch)
