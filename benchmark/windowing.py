@@ -45,6 +45,7 @@ Roundabout rules (rounD has no lanes; preset `round2024`; every rule here is a p
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,6 +57,25 @@ from benchmark.protocol import Protocol
 
 SPLITS = ("train", "val", "test")
 _CHUNK = 200_000  # samples per neighbour-search chunk: bounds the candidate-pair memory
+_INT32_ROWS = 2**31 - 2**20  # row pointers are int32 below this many rows (room for row + window offsets)
+
+
+def pointer_dtype(n_rows: int) -> np.dtype:
+    """dtype of row pointers into a table of `n_rows` rows: int32 where it fits, else int64."""
+    return np.dtype(np.int32) if n_rows < _INT32_ROWS else np.dtype(np.int64)
+
+
+def recording_spans(recording: np.ndarray) -> list[tuple[int, int]] | None:
+    """[(first row, end row)] of each recording's contiguous rows, or None if rows are not grouped by
+    recording (sorted tables are: the adapters sort by recording, vehicle, frame)."""
+    n = len(recording)
+    if n == 0:
+        return []
+    change = np.flatnonzero(recording[1:] != recording[:-1]) + 1
+    if len(np.unique(recording[np.r_[0, change]])) != len(change) + 1:
+        return None
+    bounds = np.r_[0, change, n]
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
 
 
 def matlab_round(values):
@@ -69,8 +89,9 @@ class TrackArrays:
     """Per raw row (sorted by recording, vehicle, frame). R = number of rows.
 
     pos (R, 2) float64 m (x lateral, y longitudinal); recording, vehicle, frame (R,) int64;
-    lane (R,) int64 after the protocol's lane collapse; start, end (R,) int64 = first and last row
-    of the row's track; split (R,) int8 (0 train, 1 val, 2 test).
+    lane (R,) int64 after the protocol's lane collapse; start, end (R,) row pointers (int32 from
+    `build_index` below 2**31 rows, see `pointer_dtype`; int64 accepted) = first and last row of the
+    row's track; split (R,) int8 (0 train, 1 val, 2 test).
     """
 
     pos: np.ndarray
@@ -85,9 +106,10 @@ class TrackArrays:
 
 @dataclass
 class SampleIndex:
-    """Per sample (S samples). row (S,) int64 pointer into TrackArrays; split (S,) int8;
+    """Per sample (S samples). row (S,) pointer into TrackArrays; split (S,) int8;
     lat, lon (S,) int8 0-based labels; subset (S,) int8 (keep, merge, left, right);
-    nbr_rows (S, G) int64 row pointer of each grid neighbour at t, or -1;
+    nbr_rows (S, G) row pointer of each grid neighbour at t, or -1 (pointers are int32 from
+    `build_index` below 2**31 rows, see `pointer_dtype`; int64 accepted);
     heading (S,) float64 the ego's heading at t, radians counter-clockwise from the track table's +x,
     NaN if undefined; empty unless the protocol's frame is "ego-heading"."""
 
@@ -100,11 +122,12 @@ class SampleIndex:
     heading: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
-def track_bounds(recording: np.ndarray, vehicle: np.ndarray):
-    """First and last row of each row's track, (R,) each, for rows sorted by track."""
+def track_bounds(recording: np.ndarray, vehicle: np.ndarray, dtype=np.int64):
+    """First and last row of each row's track, (R,) each of `dtype`, for rows sorted by track."""
     n = len(recording)
     new = np.r_[True, (recording[1:] != recording[:-1]) | (vehicle[1:] != vehicle[:-1])]
-    starts = np.flatnonzero(new)
+    starts = np.flatnonzero(new).astype(dtype)
+    del new
     lengths = np.diff(np.r_[starts, n])
     start = np.repeat(starts, lengths)
     end = np.repeat(starts + lengths - 1, lengths)
@@ -120,15 +143,18 @@ def collapse_lanes(lane: np.ndarray, locations: np.ndarray, protocol: Protocol) 
     return out
 
 
-def split_by_vehicle_id(recording, vehicle, protocol: Protocol) -> np.ndarray:
-    """0 train / 1 val / 2 test: id <= round(f1 * max id) of its recording, <= round(f2 * max)."""
+def split_by_vehicle_id(recording, vehicle, protocol: Protocol, spans=None) -> np.ndarray:
+    """0 train / 1 val / 2 test: id <= round(f1 * max id) of its recording, <= round(f2 * max).
+
+    spans: `recording_spans(recording)` if known (rows grouped by recording: no per-recording masks)."""
     split = np.zeros(len(recording), np.int8)
     f1, f2 = protocol.split_fractions
-    for rec in np.unique(recording):
-        rows = recording == rec
-        top = vehicle[rows].max()
-        ul1, ul2 = matlab_round(f1 * top), matlab_round(f2 * top)
+    parts = [slice(a, b) for a, b in spans] if spans is not None else \
+        [recording == rec for rec in np.unique(recording)]
+    for rows in parts:
         ids = vehicle[rows]
+        top = ids.max()
+        ul1, ul2 = matlab_round(f1 * top), matlab_round(f2 * top)
         split[rows] = np.where(ids <= ul1, 0, np.where(ids <= ul2, 1, 2))
     return split
 
@@ -145,18 +171,27 @@ def check_frames_step_by_one(tr: TrackArrays) -> None:
 
 
 def build_track_arrays(data: TrackData, protocol: Protocol) -> TrackArrays:
+    """The per-row arrays; recording by recording where rows are grouped by recording."""
     t = data.tracks
     recording = t["recording"].to_numpy(np.int64)
     vehicle = t["vehicle_id"].to_numpy(np.int64)
-    locations = np.array([data.location_of(r) for r in np.unique(recording)], dtype=object)
-    loc_of_row = locations[np.searchsorted(np.unique(recording), recording)]
-    start, end = track_bounds(recording, vehicle)
+    spans = recording_spans(recording)
+    lane = np.array(t["lane"].to_numpy(np.int64), copy=True)
+    if spans is None:
+        locations = np.array([data.location_of(r) for r in np.unique(recording)], dtype=object)
+        lane = collapse_lanes(lane, locations[np.searchsorted(np.unique(recording), recording)], protocol)
+    else:
+        for a, b in spans:                       # collapse_lanes for one location: lanes >= limit -> limit
+            limit = protocol.lane_collapse.get(data.location_of(recording[a]))
+            if limit is not None:
+                np.minimum(lane[a:b], limit, out=lane[a:b])
+    start, end = track_bounds(recording, vehicle, pointer_dtype(len(recording)))
+    pos = np.empty((len(t), 2), np.float64)
+    pos[:, 0], pos[:, 1] = t["x"].to_numpy(np.float64), t["y"].to_numpy(np.float64)
     return TrackArrays(
-        pos=np.stack([t["x"].to_numpy(np.float64), t["y"].to_numpy(np.float64)], 1),
-        recording=recording, vehicle=vehicle, frame=t["frame"].to_numpy(np.int64),
-        lane=collapse_lanes(t["lane"].to_numpy(np.int64), loc_of_row, protocol),
-        start=start, end=end,
-        split=split_by_vehicle_id(recording, vehicle, protocol),
+        pos=pos, recording=recording, vehicle=vehicle, frame=t["frame"].to_numpy(np.int64),
+        lane=lane, start=start, end=end,
+        split=split_by_vehicle_id(recording, vehicle, protocol, spans),
     )
 
 
@@ -280,12 +315,12 @@ def to_heading_frame(offsets: np.ndarray, heading: np.ndarray) -> np.ndarray:
 
 def sample_rows(tr: TrackArrays, protocol: Protocol) -> np.ndarray:
     """Rows that are samples: the track's (min_past_rows+1)-th frame <= t < last frame - m."""
-    rows = np.arange(len(tr.frame))
     long_enough = tr.end - tr.start >= protocol.min_past_rows
     past_row = np.minimum(tr.start + protocol.min_past_rows, tr.end)
     ok = long_enough & (tr.frame[past_row] <= tr.frame)
+    del long_enough, past_row
     ok &= tr.frame[tr.end] > tr.frame + protocol.min_future_frames
-    return rows[ok]
+    return np.flatnonzero(ok).astype(pointer_dtype(len(tr.frame)), copy=False)
 
 
 def _ragged_arange(starts, counts):
@@ -298,64 +333,110 @@ def _ragged_arange(starts, counts):
 
 
 class _NeighbourSearch:
-    """Rows sorted by (recording, frame, lane, y), searchable by a combined float key."""
+    """Rows first..end-1 (all rows by default; one recording's when built per recording) sorted by
+    (recording, frame, lane, y), searchable by a combined float key. Searched rows must be in the span."""
 
-    def __init__(self, tr: TrackArrays, protocol: Protocol):
+    def __init__(self, tr: TrackArrays, protocol: Protocol, span: tuple[int, int] | None = None):
         self.tr, self.protocol = tr, protocol
-        pair = tr.recording * (tr.frame.max() + 1) + tr.frame
+        self.first, end = span if span is not None else (0, len(tr.frame))
+        part = slice(self.first, end)
+        recording, frame, lane = tr.recording[part], tr.frame[part], tr.lane[part]
+        pair = recording * (frame.max() + 1) + frame
         _, self.rf = np.unique(pair, return_inverse=True)
-        self.lanes = int(tr.lane.max()) + 3                   # room for lane - 1 and lane + 1
-        y = tr.pos[:, 1]
+        del pair
+        self.lanes = int(lane.max()) + 3                   # room for lane - 1 and lane + 1
+        y = tr.pos[part, 1]
         self.y0 = y.min()
         self.width = float(y.max() - self.y0) + 2 * protocol.grid_range_m + 1.0
-        code = self.rf * self.lanes + (tr.lane + 1)
-        self.order = np.lexsort((y, code))
-        self.keys = code[self.order] * self.width + (y[self.order] - self.y0)
+        code = self.rf * self.lanes + (lane + 1)
+        order = np.lexsort((y, code))
+        self.keys = code[order] * self.width + (y[order] - self.y0)
+        self.order = (order + self.first).astype(pointer_dtype(len(tr.frame)), copy=False)
 
-    def candidates(self, rows, lane_offset):
-        """(ego row, candidate row) pairs in lane + offset at the same frame, |dy| within range+eps."""
+    def candidate_pairs(self, rows, lane_offset):
+        """(i, candidate row) pairs, i indexing `rows`: candidates in lane + offset at the same frame,
+        |dy| within range+eps."""
         tr, r = self.tr, self.protocol.grid_range_m
-        code = self.rf[rows] * self.lanes + (tr.lane[rows] + 1 + lane_offset)
+        code = self.rf[rows - self.first] * self.lanes + (tr.lane[rows] + 1 + lane_offset)
         centre = code * self.width + (tr.pos[rows, 1] - self.y0)
         lo = np.searchsorted(self.keys, centre - r - 1e-6, "left")
         hi = np.searchsorted(self.keys, centre + r + 1e-6, "right")
         counts = hi - lo
-        ego = np.repeat(rows, counts)
-        return ego, self.order[_ragged_arange(lo, counts)]
+        return np.repeat(np.arange(len(rows)), counts), self.order[_ragged_arange(lo, counts)]
+
+    def candidates(self, rows, lane_offset):
+        """(ego row, candidate row) pairs in lane + offset at the same frame, |dy| within range+eps."""
+        i, cand = self.candidate_pairs(rows, lane_offset)
+        return np.asarray(rows)[i], cand
 
 
-def neighbour_grid(rows, tr: TrackArrays, protocol: Protocol, search=None) -> np.ndarray:
-    """(S, G) row pointer of the neighbour in each grid cell at the sample's frame, or -1."""
-    search = search or _NeighbourSearch(tr, protocol)
+def _searches(rows, tr: TrackArrays, protocol: Protocol, search=None):
+    """[(samples a..b of `rows`, a maker of their _NeighbourSearch)]: one per recording where the rows (sorted)
+    and the table are grouped by recording, else one over everything (or `search` if given)."""
+    spans = recording_spans(tr.recording) if search is None else None
+    if spans is None or len(spans) < 2 or np.any(np.diff(rows) < 0):
+        return [((0, len(rows)), (lambda: search) if search is not None else
+                 functools.partial(_NeighbourSearch, tr, protocol))]
+    out = []
+    for first, end in spans:
+        a, b = np.searchsorted(rows, [first, end])
+        if b > a:
+            out.append(((int(a), int(b)), functools.partial(_NeighbourSearch, tr, protocol, (first, end))))
+    return out
+
+
+def neighbour_grid(rows, tr: TrackArrays, protocol: Protocol, search=None, eligible: bool = False) -> np.ndarray:
+    """(S, G) row pointer of the neighbour in each grid cell at the sample's frame, or -1.
+
+    eligible: also blank out neighbours that `eligible_neighbours` would (done per chunk, so no
+    second (S, G) array). Built recording by recording where rows are grouped by recording.
+    """
     cells, r, c = protocol.grid_cells, protocol.grid_range_m, protocol.grid_cell_m
-    grid = np.full((len(rows), protocol.num_neighbours), -1, np.int64)
-    position = np.empty(len(tr.frame), np.int64)
-    for chunk_start in range(0, len(rows), _CHUNK):
-        chunk = rows[chunk_start:chunk_start + _CHUNK]
-        position[chunk] = np.arange(chunk_start, chunk_start + len(chunk))
-        slots, egos, cands = [], [], []
-        for column, offset in enumerate((-1, 0, 1)):
-            ego, cand = search.candidates(chunk, offset)
-            dy = tr.pos[cand, 1] - tr.pos[ego, 1]
-            keep = np.abs(dy) < r - 1e-9
-            if offset == 0:
-                keep &= dy != 0                                 # the reference skips y == 0
-            ego, cand, dy = ego[keep], cand[keep], dy[keep]
-            # snap to 1e-6 cells first: (dy + r) / c carries float noise from the ft -> m conversion
-            cell = matlab_round(np.round((dy + r) / c, 6)).astype(np.int64)
-            slots.append(column * cells + cell)
-            egos.append(ego)
-            cands.append(cand)
-        slot, ego, cand = np.concatenate(slots), np.concatenate(egos), np.concatenate(cands)
-        if len(ego) == 0:
-            continue
-        # one vehicle per cell: the highest vehicle id wins, as the last write in the reference
-        order = np.lexsort((tr.vehicle[cand], slot, ego))
-        ego, slot, cand = ego[order], slot[order], cand[order]
-        last = np.r_[(ego[1:] != ego[:-1]) | (slot[1:] != slot[:-1]), True]
-        grid[position[ego[last]], slot[last]] = cand[last]
-    check_same_frame(grid, rows, tr)
+    G = protocol.num_neighbours
+    grid = np.full((len(rows), G), -1, pointer_dtype(len(tr.frame)))
+    rows = np.asarray(rows)
+    for (a, b), make in _searches(rows, tr, protocol, search):
+        search_here = make()
+        for chunk_start in range(a, b, _CHUNK):
+            chunk = rows[chunk_start:min(chunk_start + _CHUNK, b)]
+            _grid_chunk(grid, chunk_start, chunk, tr, protocol, search_here, cells, r, c, eligible)
+        del search_here
     return grid
+
+
+def _grid_chunk(grid, chunk_start, chunk, tr, protocol, search, cells, r, c, eligible):
+    """Fill grid[chunk_start:chunk_start + len(chunk)] (see neighbour_grid)."""
+    G = grid.shape[1]
+    slots, egos, cands = [], [], []
+    for column, offset in enumerate((-1, 0, 1)):
+        i, cand = search.candidate_pairs(chunk, offset)
+        dy = tr.pos[cand, 1] - tr.pos[chunk[i], 1]
+        keep = np.abs(dy) < r - 1e-9
+        if offset == 0:
+            keep &= dy != 0                                 # the reference skips y == 0
+        i, cand, dy = i[keep], cand[keep], dy[keep]
+        # snap to 1e-6 cells first: (dy + r) / c carries float noise from the ft -> m conversion
+        cell = matlab_round(np.round((dy + r) / c, 6)).astype(np.int64)
+        slots.append(column * cells + cell)
+        egos.append(i)
+        cands.append(cand)
+    slot, ego, cand = np.concatenate(slots), np.concatenate(egos), np.concatenate(cands)
+    del slots, egos, cands
+    if len(ego) == 0:
+        return
+    # one vehicle per cell: the highest vehicle id wins, as the last write in the reference
+    width = max(G, int(slot.max()) + 1)               # a slot >= G fails below, as an index, like before
+    flat = ego * width + slot
+    order = np.lexsort((tr.vehicle[cand], flat))
+    flat, cand = flat[order], cand[order]
+    last = np.r_[flat[1:] != flat[:-1], True]
+    flat, cand = flat[last], cand[last]
+    ego, slot = flat // width, flat % width
+    _check_pairs(cand, chunk[ego], tr)
+    if eligible:
+        ok = usable_neighbour(cand, chunk[ego], tr, protocol)
+        ego, slot, cand = ego[ok], slot[ok], cand[ok]
+    grid[chunk_start + ego, slot] = cand
 
 
 def check_same_frame(grid: np.ndarray, rows: np.ndarray, tr: TrackArrays) -> None:
@@ -366,7 +447,11 @@ def check_same_frame(grid: np.ndarray, rows: np.ndarray, tr: TrackArrays) -> Non
     if not present.any():
         return
     ego = np.broadcast_to(np.asarray(rows)[:, None], grid.shape)[present]
-    nbr = grid[present]
+    _check_pairs(grid[present], ego, tr)
+
+
+def _check_pairs(nbr: np.ndarray, ego: np.ndarray, tr: TrackArrays) -> None:
+    """check_same_frame on (neighbour row, sample row) pairs."""
     wrong = np.flatnonzero((tr.frame[nbr] != tr.frame[ego]) | (tr.recording[nbr] != tr.recording[ego]))
     if wrong.size:
         i = wrong[0]
@@ -478,19 +563,24 @@ def build_index(data: TrackData, protocol: Protocol, progress: bool = False):
     tr = build_track_arrays(data, protocol)
     check_frames_step_by_one(tr)
     rows = sample_rows(tr, protocol)
-    travelled = path_length(tr)
     needs_heading = protocol.frame == "ego-heading" or protocol.lat_rule == "heading-change"
+    needs_path = needs_heading or protocol.lon_rule == "path-speed-ratio"
+    travelled = path_length(tr) if needs_path else None
     heading = row_headings(tr, travelled, protocol) if needs_heading else None
     steps.update()
     lat, lon, subset = maneuver_labels(data, rows, tr, travelled, heading, protocol)
     steps.update()
-    sample_heading = heading[rows] if heading is not None else np.full(len(rows), np.nan)
+    sample_heading = heading[rows] if heading is not None else np.full(len(rows) if needs_heading else 0, np.nan)
+    del travelled, heading                  # per-row temporaries: freed before the neighbour search
     if protocol.neighbour_layout == "nearest-k":
+        if not needs_heading:
+            sample_heading = np.full(len(rows), np.nan)
         grid = nearest_neighbours(rows, tr, sample_heading, protocol)
-    else:
-        grid = neighbour_grid(rows, tr, protocol)
-    steps.update()
-    grid = eligible_neighbours(grid, rows, tr, protocol)
+        steps.update()
+        grid = eligible_neighbours(grid, rows, tr, protocol)
+    else:                                   # eligibility applied chunk by chunk inside
+        grid = neighbour_grid(rows, tr, protocol, eligible=True)
+        steps.update()
     steps.update()
     steps.close()
     if protocol.frame != "ego-heading":
