@@ -120,8 +120,8 @@ def neural_perf(settings: PerfSettings, n_batches: int = 60) -> list[Figure]:
         figures += pipeline_figures(cls, run, label)
         if cls is CSLSTM:
             rate = run["end_to_end"]
-            figures.append(Figure(f"cslstm end-to-end training (gather + step, quick-profile batches of {label}, "
-                                  "vs the reference implementation)", rate, "samples/s",
+            figures.append(Figure(f"cslstm end-to-end training vs the reference implementation (gather + step, "
+                                  f"quick-profile batches of {label})", rate, "samples/s",
                                   baseline=REFERENCE_CSLSTM_TRAIN_RATE, ratio=rate / REFERENCE_CSLSTM_TRAIN_RATE,
                                   note=f"baseline: {REFERENCE_SOURCE}; goal ratio >= 1.5"))
     return figures

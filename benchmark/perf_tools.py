@@ -153,8 +153,9 @@ def with_model_features(model: TorchPredictor, data):
 
 def pipeline_run(cls, data, n_batches: int = 60, seed: int = 0, device: str = "cpu",
                  options: dict | None = None) -> dict:
-    """One model's prefetched training loop on `data` (a windowed split) and its gather rate alone:
-    {"end_to_end", "wait_share", "gather"} (samples/s, fraction, samples/s)."""
+    """One model's prefetched training loop on `data` (a windowed split), its inference on gathered
+    batches and the gather rate alone: {"end_to_end", "wait_share", "inference", "gather"}
+    (samples/s, fraction, samples/s, samples/s)."""
     model = make_model(cls, data.protocol, device, seed, options)
     data = with_model_features(model, data)
     batch_size = model.settings()["batch_size"]
@@ -162,15 +163,32 @@ def pipeline_run(cls, data, n_batches: int = 60, seed: int = 0, device: str = "c
         raise BenchError(f"{len(data)} samples are too few for {n_batches + 1} batches of {batch_size}")
     run = training_pipeline(model, data, n_batches, seed)
     return {"end_to_end": run["samples"] / run["seconds"], "wait_share": run["waited"] / run["seconds"],
+            "inference": inference_rate(model, data, batch_size, n_batches, seed),
             "gather": gather_rate(data, batch_size, n_batches, seed)}
 
 
+def inference_rate(model: TorchPredictor, data: SampleSet, batch_size: int, n_batches: int, seed: int = 0) -> float:
+    """Samples/s of gathering shuffled batches and `predict`ing them (one warm-up batch untimed)."""
+    rng = np.random.default_rng([seed, 1])
+    batches = data.batches(batch_size, shuffle=True, rng=rng)
+    model.predict(next(batches))
+    started = time.perf_counter()
+    count = 0
+    for batch in islice(batches, n_batches):
+        model.predict(batch)
+        count += len(batch)
+    return count / (time.perf_counter() - started)
+
+
 def pipeline_figures(cls, run: dict, data_label: str) -> list[Figure]:
-    """"<name> data wait share of a training step" (%) and "<name> batch gathering alone" (samples/s)
-    from a `pipeline_run` result."""
+    """"<name> data wait share of a training step" (%), "<name> end-to-end training" and "... inference"
+    and "<name> batch gathering alone" (samples/s) from a `pipeline_run` result."""
     return [
         Figure(f"{cls.name} data wait share of a training step (prefetch thread, {data_label})",
                100 * run["wait_share"], "%", note="goal on a CPU: < 10 %"),
+        Figure(f"{cls.name} end-to-end training (gather + step, {data_label})", run["end_to_end"], "samples/s"),
+        Figure(f"{cls.name} end-to-end inference (gather + predict, {data_label})", run["inference"],
+               "samples/s"),
         Figure(f"{cls.name} batch gathering alone (gather + tensors, one thread, {data_label})", run["gather"],
                "samples/s", baseline=run["end_to_end"], ratio=run["gather"] / run["end_to_end"],
                note=f"baseline: {cls.name} end-to-end training; one gather thread feeds at most "

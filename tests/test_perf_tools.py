@@ -76,6 +76,7 @@ def test_pipeline_run_reports_wait_share_and_rates():
     assert 0 <= run["wait_share"] < 1 and run["end_to_end"] > 0 and run["gather"] > 0
     figures = pipeline_figures(CSLSTM, run, label)
     assert all(isinstance(f, Figure) for f in figures)
-    assert [f.unit for f in figures] == ["%", "samples/s"]
-    assert figures[1].ratio == pytest.approx(run["gather"] / run["end_to_end"])
+    assert [f.unit for f in figures] == ["%", "samples/s", "samples/s", "samples/s"]
+    assert figures[-1].ratio == pytest.approx(run["gather"] / run["end_to_end"])
+    assert run["inference"] > 0
     assert np.isfinite([f.value for f in figures]).all()
