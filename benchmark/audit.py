@@ -146,7 +146,7 @@ def rescore_file(path: Path, n_boot: int = 200) -> dict:
     protocol, current scoring code) and rewrite the file atomically; training is not redone."""
     import json
 
-    from benchmark.results import git_commit, write_json
+    from benchmark.results import git_commit, vehicle_sums, write_json
     from benchmark.scoring import summarise
 
     path = Path(path)
@@ -154,6 +154,7 @@ def rescore_file(path: Path, n_boot: int = 200) -> dict:
     protocol = protocol_of(result)
     scores = rescore(stored(result, path.parent), protocol)
     result["splits"] = summarise(scores, protocol, n_boot=n_boot, seed=result["seed"])
+    result["per_vehicle"] = vehicle_sums(scores, protocol)
     result["rescored"] = {"git_commit": git_commit(), "n_boot": n_boot}
     write_json(path, result)
     return result

@@ -50,6 +50,15 @@ def cmd_run(args):
     print(f"results written under {cfg.out}/")
 
 
+def cmd_sweep(args):
+    from benchmark.sweep import run_sweep, sweep_from_args
+
+    if args.device:
+        check_device(args.device)
+    sweep, dry_run = sweep_from_args(args)
+    run_sweep(sweep, dry_run=dry_run, progress=not args.no_progress)
+
+
 def cmd_list(args):
     if args.kind == "protocols":
         for name in registry.names("protocol"):
@@ -245,6 +254,31 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="redo models whose results already exist")
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(func=cmd_run)
+
+    sw = sub.add_parser("sweep", help="a grid of runs (models x datasets x seeds x settings), locally or on Ray")
+    sw.add_argument("file", nargs="?", help="a TOML sweep file (else the grid from the options below)")
+    sw.add_argument("--models", help="comma-separated model names")
+    sw.add_argument("--datasets", help="comma-separated dataset names (default sim-us101)")
+    sw.add_argument("--data-dir", help="raw data directory (one dataset only)")
+    sw.add_argument("--seeds", help="e.g. 0-4 or 0,1,2 (default 0)")
+    sw.add_argument("--set", action="append", metavar="KEY=VALUE", help="a setting of every cell (repeatable)")
+    sw.add_argument("--set-grid", action="append", metavar="KEY=V1,V2",
+                    help="a setting swept over its values (repeatable; cells are the product)")
+    sw.add_argument("--protocol")
+    sw.add_argument("--profile")
+    sw.add_argument("--device")
+    sw.add_argument("--train-fraction", type=float)
+    sw.add_argument("--out", help="results directory (default runs, or the file's `out`)")
+    sw.add_argument("--bootstrap", type=int, help="bootstrap resamples for each result's 95%% interval")
+    sw.add_argument("--executor", choices=("local", "ray"), help="local process pool (default) or Ray")
+    sw.add_argument("--workers", type=int, help="local worker processes (default 1)")
+    sw.add_argument("--address", help="Ray cluster: auto or ray://HOST:PORT (default: a local Ray)")
+    sw.add_argument("--cache-dir", help="index and checkpoint cache, on storage that every Ray node sees")
+    sw.add_argument("--cpus-per-cell", type=int, help="Ray CPUs per cell (default 1 for quick, 2 otherwise)")
+    sw.add_argument("--logs", help="per-cell log files (default OUT/logs)")
+    sw.add_argument("--dry-run", action="store_true", help="list the cells, which are done, and cost estimates")
+    sw.add_argument("--no-progress", action="store_true")
+    sw.set_defaults(func=cmd_sweep)
 
     ls = sub.add_parser("list", help="list registered models, datasets or protocols")
     ls.add_argument("kind", choices=("models", "datasets", "protocols"))

@@ -208,6 +208,8 @@ class Predictor(ABC):
 
     name: str = "?"
     description: str = ""
+    # part of every result's configuration key: bump it when a change to the model moves its numbers
+    version: str = "1"
     # options that make the model small and fast enough for the registry-driven test
     tiny_options: dict = {}
 

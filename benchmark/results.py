@@ -15,6 +15,12 @@ from pathlib import Path
 from benchmark.errors import BadInput
 
 SCHEMA_VERSION = 1
+# The numerics of the core (windowing, scoring, metrics, the runner's data flow): bump it by hand
+# whenever a change there moves any stored number. It goes into every configuration key together
+# with the model's and the dataset adapter's own `version`, so a stored result is reused only when
+# the current code would produce it (a hash of the sources would invalidate every result at every
+# commit, also for edits that change no number).
+NUMERICS_VERSION = "2"
 
 
 def write_json(path: Path, obj) -> None:
@@ -32,10 +38,45 @@ def write_json(path: Path, obj) -> None:
             os.unlink(tmp)
 
 
-def config_key(model, dataset, protocol: dict, profile, seed, data_fingerprint, options, train_fraction) -> str:
-    text = json.dumps([model, dataset, protocol, profile, seed, data_fingerprint, options, train_fraction],
+def code_identity(model_cls, adapter) -> dict:
+    """The versions of the code that produce a result: the core's NUMERICS_VERSION, the model's
+    and the adapter's own `version` attributes (bumped by hand when their numbers change)."""
+    return {"numerics": NUMERICS_VERSION, "model": str(getattr(model_cls, "version", "1")),
+            "adapter": str(getattr(adapter, "version", "1"))}
+
+
+def config_key(model, dataset, protocol: dict, profile, seed, data_fingerprint, options, train_fraction,
+               code: dict) -> str:
+    """Hash of everything that decides a result's numbers, the code's identity (`code_identity`) included."""
+    text = json.dumps([model, dataset, protocol, profile, seed, data_fingerprint, options, train_fraction, code],
                       sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def vehicle_sums(scores, protocol) -> dict:
+    """Compact per-vehicle error sums of the overall test set, for bootstraps across results.
+
+    {"vehicle": [V cluster ids], "steps": [the future steps the horizon rule reads],
+    "sq_err": [V x len(steps)] summed squared errors, "count": [V x len(steps)] valid samples}.
+    The 'point' rule reads the horizon steps only; 'window' every step up to the last horizon.
+    A horizon RMSE is sqrt(sum sq_err / sum count) over the (weighted) vehicles, per step, then
+    reduced to horizons with the protocol's rule.
+    """
+    import numpy as np
+
+    steps = list(protocol.horizon_steps)
+    if protocol.horizon != "point":
+        steps = list(range(steps[-1] + 1))
+    vehicles, cluster = np.unique(scores.vehicle, return_inverse=True)
+    sq = np.where(scores.mask, scores.sq, 0.0)[:, steps]
+    count = scores.mask[:, steps].astype(np.int64)
+    sq_sum = np.zeros((len(vehicles), len(steps)))
+    count_sum = np.zeros((len(vehicles), len(steps)), np.int64)
+    np.add.at(sq_sum, cluster, sq)
+    np.add.at(count_sum, cluster, count)
+    return {"vehicle": [int(v) for v in vehicles], "steps": steps,
+            "sq_err": [[float(f"{v:.9g}") for v in row] for row in sq_sum],
+            "count": count_sum.tolist()}
 
 
 def variant_label(options: dict, train_fraction: float) -> str:

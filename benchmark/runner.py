@@ -21,7 +21,8 @@ from benchmark.contracts import FitContext, random_fraction
 from benchmark.errors import BadInput, BenchError
 from benchmark.predictions import PredictionWriter, preds_dir
 from benchmark.protocol import canonical_field, with_overrides
-from benchmark.results import config_key, provenance, result_path, variant_label, write_json
+from benchmark.results import (code_identity, config_key, provenance, result_path, variant_label, vehicle_sums,
+                               write_json)
 from benchmark.scoring import SampleScores, score_batch, summarise
 from benchmark.windowing import split_sets
 
@@ -130,20 +131,34 @@ def run(cfg: RunConfig) -> list[dict]:
     protocol, adapter, data_options, model_options, splits, meta = prepare(cfg)
     results = []
     for name in cfg.models:
-        key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, meta["fingerprint"],
-                         model_options[name], cfg.train_fraction)
-        draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(),
-                 "profile": cfg.profile, "seed": cfg.seed,
-                 "variant": variant_label(model_options[name], cfg.train_fraction)}
-        path = result_path(cfg.out, draft)
-        if path.exists() and not cfg.force:
-            old = json.loads(path.read_text())
-            if old.get("config_key") == key:
-                print(f"{name}: reusing {path} (same configuration; --force to redo)")
-                results.append(old)
-                continue
+        key, path = planned(cfg, name, protocol, adapter, meta["fingerprint"], model_options[name])
+        old = finished(path, key)
+        if old is not None and not cfg.force:
+            print(f"{name}: reusing {path} (same configuration and code; --force to redo)")
+            results.append(old)
+            continue
         results.append(run_model(cfg, name, protocol, model_options[name], splits, meta, key, path))
     return results
+
+
+def planned(cfg: RunConfig, name: str, protocol, adapter, fingerprint: str, options: dict) -> tuple[str, Path]:
+    """(configuration key, result path) of model `name` in `cfg`: what `run` writes and checks."""
+    key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, fingerprint, options,
+                     cfg.train_fraction, code_identity(registry.model(name), adapter))
+    draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(), "profile": cfg.profile,
+             "seed": cfg.seed, "variant": variant_label(options, cfg.train_fraction)}
+    return key, result_path(cfg.out, draft)
+
+
+def finished(path: Path, key: str) -> dict | None:
+    """The stored result at `path` if it has configuration key `key` (else None: it is to be run)."""
+    if not path.exists():
+        return None
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return old if isinstance(old, dict) and old.get("config_key") == key else None
 
 
 def with_row_features(predictor, splits: dict, protocol, meta: dict, cfg) -> dict:
@@ -191,6 +206,8 @@ def run_model(cfg, name, protocol, options, splits, meta, key, path) -> dict:
         "samples": {s: len(v) for s, v in splits.items()} | {"train_used": len(train)},
         "splits": summarise(scores, protocol, n_boot=cfg.n_boot, seed=cfg.seed),
         "train_seconds": round(train_seconds, 3), "eval_seconds": round(eval_seconds, 3),
+        "code": code_identity(cls, registry.dataset(cfg.dataset)),
+        "per_vehicle": vehicle_sums(scores, protocol),
         "provenance": provenance(),
         "predictions": preds_dir(path).name,
     }

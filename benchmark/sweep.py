@@ -1,0 +1,643 @@
+"""`bench sweep`: a grid of runs (models x datasets x seeds x settings), locally or on Ray.
+
+A cell is one (model, dataset, protocol settings, profile, seed, options) run. It is run by the
+runner's own `run` with a one-model RunConfig, so it writes exactly the result JSON and stored
+predictions that `bench run` writes, in the same place; a finished cell (same configuration key,
+which holds the code's identity) is skipped, and unfinished neural training resumes from its
+checkpoint. A failing cell is reported at the end with its one-line error; the others go on.
+
+Executors: `local`, a pool of worker processes whose torch / BLAS threads are set so that
+workers x threads does not exceed the cores; `ray`, one Ray task per cell, its files shipped back
+to the driver's --out. Either way the dataset index is built once, by the driver, before any cell
+starts, into the cache that the workers memory-map (--cache-dir: a cache on shared storage for a
+cluster).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import itertools
+import json
+import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+from benchmark.errors import BenchError, one_line
+
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
+GRID_KEYS = {"models", "datasets", "dataset", "seeds", "set", "set_grid", "data_dir", "protocol", "profile",
+             "device", "train_fraction"}
+FILE_KEYS = GRID_KEYS | {"grid", "out", "bootstrap", "executor", "workers", "address", "cache_dir",
+                         "cpus_per_cell", "description"}
+
+
+class SweepFailed(BenchError):
+    """Some cells failed (listed above the message); the others finished."""
+
+    exit_code = 1
+
+
+@dataclass(frozen=True)
+class Cell:
+    model: str
+    dataset: str
+    seed: int = 0
+    sets: tuple = ()                  # sorted (key, value) pairs, as `--set`
+    data_dir: str | None = None
+    protocol: str = "deo2018"
+    profile: str = "quick"
+    device: str = "cpu"
+    train_fraction: float = 1.0
+
+    def label(self) -> str:
+        extra = "".join(f", {k}={v}" for k, v in self.sets)
+        return f"{self.model} on {self.dataset}, seed {self.seed}{extra}"
+
+    def run_config(self, out, n_boot: int, progress: bool = True):
+        from benchmark.runner import RunConfig
+
+        return RunConfig(models=[self.model], dataset=self.dataset, data_dir=self.data_dir,
+                         protocol=self.protocol, sets=dict(self.sets), seed=self.seed, profile=self.profile,
+                         device=self.device, out=Path(out), progress=progress,
+                         train_fraction=self.train_fraction, n_boot=n_boot)
+
+
+@dataclass
+class Plan:
+    cell: Cell
+    key: str | None                   # None: not computable without preparing the data (dry run)
+    path: Path
+    done: bool | None                 # None: unknown (a result file exists, its data is not checked)
+    estimate_s: float | None = None
+    estimate_from: str = ""
+
+
+@dataclass
+class Sweep:
+    cells: list
+    out: Path = Path("runs")
+    n_boot: int = 200
+    executor: str = "local"
+    workers: int = 1
+    address: str | None = None
+    cache_dir: str | None = None
+    cpus_per_cell: int | None = None
+    logs: Path | None = None
+
+    @property
+    def log_dir(self) -> Path:
+        return Path(self.logs) if self.logs else Path(self.out) / "logs"
+
+
+# -- building the grid ------------------------------------------------------------------------
+
+def parse_seeds(text) -> list[int]:
+    """'0-4' -> [0, 1, 2, 3, 4]; '0,1,2' -> [0, 1, 2]; a list of ints as is."""
+    if isinstance(text, int):
+        text = [text]
+    if isinstance(text, list):
+        parts = [str(x) for x in text]
+    else:
+        parts = [p.strip() for p in str(text).split(",") if p.strip()]
+    seeds = []
+    for part in parts:
+        span = re.fullmatch(r"(\d+)-(\d+)", part)
+        try:
+            seeds += list(range(int(span[1]), int(span[2]) + 1)) if span else [int(part)]
+        except ValueError:
+            raise BenchError(f"--seeds {text}: expected e.g. 0-4 or 0,1,2 (non-negative integers)") from None
+    if not seeds or min(seeds) < 0:
+        raise BenchError(f"--seeds {text}: expected e.g. 0-4 or 0,1,2 (non-negative integers)")
+    return list(dict.fromkeys(seeds))
+
+
+def _names(value, what) -> list[str]:
+    items = value if isinstance(value, list) else str(value).split(",")
+    names = [str(x).strip() for x in items if str(x).strip()]
+    if not names:
+        raise BenchError(f"{what}: expected one or more comma-separated names, got '{value}'")
+    return list(dict.fromkeys(names))
+
+
+def parse_set_grid(pairs) -> dict:
+    """['horizon=point,window'] (or a TOML table {key: [values]}) -> {key: [values]}."""
+    if isinstance(pairs, dict):
+        return {str(k): [str(v) for v in (vs if isinstance(vs, list) else [vs])] for k, vs in pairs.items()}
+    out = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise BenchError(f"--set-grid {pair}: expected key=value1,value2")
+        key, values = pair.split("=", 1)
+        vals = [v.strip() for v in values.split(",") if v.strip()]
+        if not vals:
+            raise BenchError(f"--set-grid {pair}: no value")
+        out[key.strip()] = vals
+    return out
+
+
+def _applies(key: str, model: str) -> bool:
+    """Whether setting `key` reaches `model`: every plain key does; MODEL.option only its model
+    (and variants named MODEL-..., as in `bench run`)."""
+    if "." not in key:
+        return True
+    prefix = key.split(".", 1)[0]
+    return model == prefix or model.startswith(prefix + "-")
+
+
+def expand(spec: dict) -> list[Cell]:
+    """Cells of one grid spec {models, datasets, seeds, set, set_grid, ...}, in a stable order."""
+    unknown = set(spec) - GRID_KEYS
+    if unknown:
+        raise BenchError(f"sweep grid: unknown key(s) {', '.join(sorted(unknown))}; "
+                         f"valid: {', '.join(sorted(GRID_KEYS))}")
+    if "models" not in spec:
+        raise BenchError("sweep grid: no models (--models a,b or models = [...])")
+    models = _names(spec["models"], "models")
+    datasets = _names(spec.get("datasets", spec.get("dataset", "sim-us101")), "datasets")
+    data_dir = spec.get("data_dir")
+    if data_dir is not None and len(datasets) > 1:
+        raise BenchError("--data-dir: only with one dataset (give one sweep grid per dataset)")
+    seeds = parse_seeds(spec.get("seeds", [0]))
+    fixed = {str(k): str(v) for k, v in (spec.get("set") or {}).items()}
+    grid = parse_set_grid(spec.get("set_grid") or {})
+    overlap = set(fixed) & set(grid)
+    if overlap:
+        raise BenchError(f"--set and --set-grid both give {', '.join(sorted(overlap))}")
+    combos = [dict(zip(grid, values)) for values in itertools.product(*grid.values())] or [{}]
+    try:
+        fraction = float(spec.get("train_fraction", 1.0))
+    except (TypeError, ValueError):
+        raise BenchError(f"train_fraction {spec.get('train_fraction')}: expected a number") from None
+    for key in list(fixed) + list(grid):
+        prefix = key.split(".", 1)[0] if "." in key else None
+        if prefix is not None and not any(_applies(key, m) for m in models):
+            raise BenchError(f"--set {key}: no model of this grid is named '{prefix}' ({', '.join(models)})")
+    cells = []
+    for dataset, combo, model, seed in itertools.product(datasets, combos, models, seeds):
+        sets = tuple(sorted((k, v) for k, v in {**fixed, **combo}.items() if _applies(k, model)))
+        cells.append(Cell(model=model, dataset=dataset, seed=seed, sets=sets,
+                          data_dir=None if data_dir is None else str(data_dir),
+                          protocol=str(spec.get("protocol", "deo2018")), profile=str(spec.get("profile", "quick")),
+                          device=str(spec.get("device", "cpu")), train_fraction=fraction))
+    return list(dict.fromkeys(cells))
+
+
+def read_sweep_file(path) -> tuple[list[Cell], dict]:
+    """(cells, settings) of a TOML sweep file: top-level grid keys are defaults for each [[grid]]
+    table (no [[grid]]: the top level is the one grid); out, workers, executor... are settings."""
+    import tomllib
+
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise BenchError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise BenchError(f"{path}: not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise BenchError(f"{path}: not valid TOML ({exc})") from None
+    unknown = set(data) - FILE_KEYS
+    if unknown:
+        raise BenchError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}; valid: {', '.join(sorted(FILE_KEYS))}")
+    defaults = {k: v for k, v in data.items() if k in GRID_KEYS}
+    grids = data.get("grid", [defaults])
+    if not isinstance(grids, list) or not all(isinstance(g, dict) for g in grids):
+        raise BenchError(f"{path}: 'grid' must be an array of tables ([[grid]])")
+    cells = []
+    for number, grid in enumerate(grids, 1):
+        try:
+            cells += expand({**defaults, **grid})
+        except BenchError as exc:
+            raise BenchError(f"{path}: grid {number}: {exc}") from None
+    settings = {k: v for k, v in data.items() if k not in GRID_KEYS and k != "grid"}
+    if "out" in settings:                          # relative to the working directory, as on the command line
+        settings["out"] = str(settings["out"])
+    return list(dict.fromkeys(cells)), settings
+
+
+# -- planning ---------------------------------------------------------------------------------
+
+def _resolved(cell: Cell):
+    """(adapter, protocol, data options, model options) of `cell`; BenchError for a bad setting."""
+    from benchmark import registry
+    from benchmark.protocol import with_overrides
+    from benchmark.runner import sort_overrides
+
+    model_cls = registry.model(cell.model)
+    adapter = registry.dataset(cell.dataset)
+    if not adapter.available:
+        raise BenchError(f"dataset '{cell.dataset}' is not available: {adapter.unavailable_reason}")
+    base = registry.protocol(cell.protocol)
+    proto_sets, data_options, model_options = sort_overrides(dict(cell.sets), [cell.model], adapter, base)
+    protocol = with_overrides(base, proto_sets)
+    check_model_settings(model_cls, protocol, cell, model_options[cell.model])
+    return adapter, protocol, data_options, model_options[cell.model]
+
+
+def check_model_settings(model_cls, protocol, cell: Cell, options: dict):
+    """Construct the model (no data, no training) so that a bad option or profile fails now."""
+    from benchmark.contracts import FitContext
+
+    ctx = FitContext(protocol=protocol, profile=cell.profile, device=cell.device, seed=cell.seed,
+                     progress=False, options=options)
+    model = model_cls(ctx)
+    if callable(getattr(model, "settings", None)):
+        model.settings()
+
+
+def plan(sweep: Sweep, dry_run: bool = False) -> list[Plan]:
+    """Every cell's key, result path and state; BenchError (before any work) for a bad cell.
+
+    Data fingerprints of datasets read from a --data-dir are computed (they hash the files);
+    a generated dataset (sim-us101) is only fingerprinted when not a dry run, since that may
+    simulate it.
+    """
+    from benchmark.runner import finished, planned
+
+    fingerprints, plans = {}, []
+    for cell in sweep.cells:
+        try:
+            adapter, protocol, data_options, options = _resolved(cell)
+        except BenchError as exc:
+            raise BenchError(f"cell {cell.label()}: {exc}") from None
+        cfg = cell.run_config(sweep.out, sweep.n_boot)
+        fp_key = (cell.dataset, cell.data_dir, tuple(sorted(data_options.items())))
+        if fp_key not in fingerprints:
+            cheap = getattr(adapter, "needs_data_dir", True)
+            fingerprints[fp_key] = adapter.fingerprint(cell.data_dir, data_options) if cheap or not dry_run else None
+        fingerprint = fingerprints[fp_key]
+        if fingerprint is None:
+            key, path = planned(cfg, cell.model, protocol, adapter, "", options)
+            plans.append(Plan(cell, None, path, None if path.exists() else False))
+            continue
+        key, path = planned(cfg, cell.model, protocol, adapter, fingerprint, options)
+        plans.append(Plan(cell, key, path, finished(path, key) is not None))
+    paths = [p.path for p in plans]
+    if len(set(paths)) != len(paths):
+        dup = next(p for p in paths if paths.count(p) > 1)
+        raise BenchError(f"two cells of the sweep write the same result file {dup}")
+    return plans
+
+
+def add_estimates(plans: list[Plan], previous: list[dict]):
+    """Each plan's cost from previous results of the same model and dataset (same profile first)."""
+    for p in plans:
+        same = [r for r in previous if r.get("model") == p.cell.model and r.get("dataset") == p.cell.dataset]
+        exact = [r for r in same if r.get("profile") == p.cell.profile]
+        pool = exact or same
+        if pool:
+            secs = sorted(float(r.get("train_seconds", 0)) + float(r.get("eval_seconds", 0)) for r in pool)
+            p.estimate_s = secs[len(secs) // 2]
+            p.estimate_from = (f"{len(pool)} previous run{'s' if len(pool) > 1 else ''}"
+                               + ("" if exact else f", profile {pool[0].get('profile')}"))
+
+
+def previous_results(*dirs) -> list[dict]:
+    out = []
+    for d in dirs:
+        if d and Path(d).is_dir():
+            for path in Path(d).rglob("*.json"):
+                try:
+                    r = json.loads(path.read_text())
+                except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+                    continue
+                if isinstance(r, dict) and r.get("kind") == "bench-result":
+                    out.append(r)
+    return out
+
+
+def fmt_seconds(s) -> str:
+    if s is None:
+        return "?"
+    s = int(round(s))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s // 3600}h{s % 3600 // 60:02d}m"
+
+
+def describe(plans: list[Plan], workers: int) -> str:
+    """The dry-run listing: one line per cell, then the totals."""
+    lines = []
+    for i, p in enumerate(plans, 1):
+        state = {True: "done", False: "to run", None: "result exists (data not fingerprinted in a dry run)"}[p.done]
+        est = "" if p.done else (f"  est. {fmt_seconds(p.estimate_s)} ({p.estimate_from})" if p.estimate_s is not None
+                                 else "  est. unknown (no previous run of this model on this dataset)")
+        lines.append(f"{i:>3}. {p.cell.label()} [{p.cell.protocol}, {p.cell.profile}] -> {p.path.name}: {state}{est}")
+    todo = [p for p in plans if not p.done]
+    known = [p.estimate_s for p in todo if p.estimate_s is not None]
+    total = sum(known)
+    lines.append(f"{len(plans)} cells: {sum(1 for p in plans if p.done)} done, {len(todo)} to run; "
+                 f"estimated {fmt_seconds(total)} of work"
+                 + (f" for the {len(known)} with an estimate" if len(known) != len(todo) else "")
+                 + f", about {fmt_seconds(total / max(1, workers))} wall time on {workers} worker"
+                 + ("s" if workers > 1 else ""))
+    return "\n".join(lines)
+
+
+# -- running one cell (in a worker) -----------------------------------------------------------
+
+def set_threads(threads: int):
+    """Cap BLAS and torch threads of this process (env for libraries not yet loaded)."""
+    for var in THREAD_VARIABLES:
+        os.environ[var] = str(threads)
+    if "torch" in sys.modules:
+        import torch
+        torch.set_num_threads(threads)
+
+
+def run_cell(cell: Cell, out: str, n_boot: int, log_path: str, threads: int) -> dict:
+    """Run one cell with the runner, stdout and stderr (with its progress) into `log_path`.
+
+    Returns {"status": "done" | "reused" | "failed", "error": one line, "seconds": wall time}.
+    """
+    from benchmark.runner import run
+
+    set_threads(threads)
+    start = time.perf_counter()
+    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+    with open(log_path, "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        print(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} {cell.label()} [{cell.protocol}, {cell.profile}], "
+              f"{threads} thread(s)", flush=True)
+        try:
+            run(cell.run_config(out, n_boot, progress=True))
+            status, error = "done", ""
+        except BenchError as exc:
+            status, error = "failed", str(exc)
+            print(f"bench: error: {exc}")
+        except Exception as exc:                       # a crash of one cell must not stop the others
+            status, error = "failed", f"{type(exc).__name__}: {one_line(exc)}"
+            traceback.print_exc()
+        print(f"== {status} in {time.perf_counter() - start:.1f} s", flush=True)
+    return {"status": status, "error": error, "seconds": time.perf_counter() - start}
+
+
+def run_cell_shipped(cell: Cell, n_boot: int, threads: int, cache_dir: str | None) -> dict:
+    """A Ray task: run the cell into a temporary --out and return its files (bytes) and log."""
+    if cache_dir:
+        os.environ["BENCH_CACHE"] = cache_dir
+    with tempfile.TemporaryDirectory(prefix="bench-cell-") as tmp:
+        log = Path(tmp) / "cell.log"
+        outcome = run_cell(cell, str(Path(tmp) / "out"), n_boot, str(log), threads)
+        files = {}
+        for path in sorted((Path(tmp) / "out").rglob("*")):
+            if path.is_file():
+                files[str(path.relative_to(Path(tmp) / "out"))] = path.read_bytes()
+        outcome["files"] = files
+        outcome["log"] = log.read_text() if log.exists() else ""
+    return outcome
+
+
+def receive_files(files: dict, out: Path):
+    """Write a shipped cell's files under `out`: predictions directories renamed into place
+    complete, the result JSON last (so a result never points at missing predictions)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    groups: dict = {}
+    for rel, data in files.items():
+        top = Path(rel).parts[0]
+        groups.setdefault(top, {})[rel] = data
+    for top in sorted(groups, key=lambda t: t.endswith(".json")):
+        target = out / top
+        if top.endswith(".json") and len(groups[top]) == 1:
+            fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{top}.", suffix=".tmp")
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(groups[top][top])
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, target)
+            continue
+        tmp = Path(tempfile.mkdtemp(dir=out, prefix=f".{top}."))
+        for rel, data in groups[top].items():
+            dest = tmp / Path(rel).relative_to(top)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            dest.write_bytes(data)
+        if target.exists():
+            shutil.rmtree(target)
+        tmp.rename(target)
+
+
+# -- the driver -------------------------------------------------------------------------------
+
+def cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def prepare_indexes(plans: list[Plan], out, n_boot: int, progress: bool = True):
+    """Build (or load) each dataset index that a pending cell needs, once, before any cell runs."""
+    from benchmark.cache import SCORING_ONLY
+    from benchmark.runner import prepare
+
+    seen = set()
+    for p in plans:
+        if p.done:
+            continue
+        adapter, protocol, data_options, _ = _resolved(p.cell)
+        shaping = {k: v for k, v in protocol.to_dict().items() if k not in SCORING_ONLY}
+        ident = (p.cell.dataset, p.cell.data_dir, json.dumps([sorted(data_options.items()), shaping], sort_keys=True))
+        if ident in seen:
+            continue
+        seen.add(ident)
+        print(f"sweep: preparing the index of {p.cell.dataset} under {protocol.name}", flush=True)
+        with contextlib.redirect_stdout(io.StringIO()):
+            prepare(p.cell.run_config(out, n_boot, progress=progress))
+
+
+class Progress:
+    def __init__(self, total: int, workers: int, estimates: dict):
+        self.total, self.workers, self.estimates = total, workers, estimates
+        self.done, self.failed, self.start, self.durations = 0, 0, time.perf_counter(), []
+
+    def line(self, what: str) -> str:
+        finished = self.done + self.failed
+        left = self.total - finished
+        running = min(self.workers, left)
+        elapsed = time.perf_counter() - self.start
+        if self.durations:
+            per_cell = sum(self.durations) / len(self.durations)
+            remaining = per_cell * left / max(1, self.workers)
+        else:
+            known = [v for v in self.estimates.values() if v is not None]
+            remaining = sum(known) / max(1, self.workers) if known else None
+        return (f"sweep: [{self.done} done, {running} running, {self.failed} failed, {left - running} waiting] "
+                f"{fmt_seconds(elapsed)} elapsed, ~{fmt_seconds(remaining)} left; {what}")
+
+
+def run_sweep(sweep: Sweep, dry_run: bool = False, progress: bool = True) -> list[dict]:
+    """Plan, then run every cell that is not done; returns [{cell, status, error, seconds}]."""
+    if sweep.cache_dir:
+        os.environ["BENCH_CACHE"] = str(Path(sweep.cache_dir).resolve())
+    if sweep.workers < 1:
+        raise BenchError(f"--workers {sweep.workers}: expected 1 or more")
+    if sweep.executor not in ("local", "ray"):
+        raise BenchError(f"--executor {sweep.executor}: expected local or ray")
+    if sweep.executor == "ray":
+        from benchmark.errors import require
+        require("ray", "ray", "bench sweep --executor ray")
+    out = Path(sweep.out)
+    if out.exists() and not out.is_dir():
+        raise BenchError(f"--out {out}: is a file, not a directory")
+    plans = plan(sweep, dry_run=dry_run)
+    add_estimates(plans, previous_results(out))
+    if dry_run:
+        print(describe(plans, sweep.workers))
+        return []
+    todo = [p for p in plans if not p.done]
+    print(f"sweep: {len(plans)} cells, {len(plans) - len(todo)} already done, {len(todo)} to run "
+          f"({sweep.executor} executor, {sweep.workers} worker{'s' if sweep.workers > 1 else ''}); "
+          f"logs in {sweep.log_dir}/", flush=True)
+    if not todo:
+        return []
+    prepare_indexes(todo, out, sweep.n_boot, progress=progress)
+    runner = run_local if sweep.executor == "local" else run_ray
+    outcomes = runner(sweep, todo)
+    failed = [o for o in outcomes if o["status"] == "failed"]
+    for o in failed:
+        print(f"sweep: FAILED {o['cell'].label()}: {o['error']} (log: {o['log']})", file=sys.stderr)
+    if failed:
+        raise SweepFailed(f"{len(failed)} of {len(todo)} cells failed (listed above); the other results are "
+                          f"written; rerun the sweep to retry the failed ones")
+    print(f"sweep: all {len(todo)} cells finished; results under {out}/")
+    return outcomes
+
+
+def log_path(sweep: Sweep, p: Plan) -> Path:
+    return sweep.log_dir / f"{p.path.stem}.log"
+
+
+def run_local(sweep: Sweep, todo: list[Plan]) -> list[dict]:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    threads = max(1, cores() // sweep.workers)
+    saved = {var: os.environ.get(var) for var in THREAD_VARIABLES}
+    for var in THREAD_VARIABLES:                        # inherited by the spawned workers
+        os.environ[var] = str(threads)
+    track = Progress(len(todo), sweep.workers, {id(p): p.estimate_s for p in todo})
+    outcomes = []
+    try:
+        pool = ProcessPoolExecutor(max_workers=sweep.workers, mp_context=multiprocessing.get_context("spawn"))
+    finally:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+    try:
+        futures = {pool.submit(run_cell, p.cell, str(sweep.out), sweep.n_boot, str(log_path(sweep, p)), threads): p
+                   for p in todo}
+        for future in as_completed(futures):
+            p = futures[future]
+            try:
+                outcome = future.result()
+            except Exception as exc:                     # the worker process itself died
+                outcome = {"status": "failed", "error": f"worker died: {type(exc).__name__}: {one_line(exc)}",
+                           "seconds": None}
+            outcomes.append(_record(track, p, outcome, log_path(sweep, p)))
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+    return outcomes
+
+
+def _record(track: Progress, p: Plan, outcome: dict, log: Path) -> dict:
+    if outcome["status"] == "failed":
+        track.failed += 1
+        what = f"FAILED {p.cell.label()}: {outcome['error']}"
+    else:
+        track.done += 1
+        if outcome.get("seconds") is not None:
+            track.durations.append(outcome["seconds"])
+        what = f"finished {p.cell.label()} ({fmt_seconds(outcome.get('seconds'))})"
+    print(track.line(what), flush=True)
+    return {"cell": p.cell, "status": outcome["status"], "error": outcome["error"],
+            "seconds": outcome.get("seconds"), "log": str(log)}
+
+
+def cell_resources(cell: Cell, cpus_per_cell: int | None) -> dict:
+    """Ray resources of a cell: GPUs from its device, CPUs from --cpus-per-cell or its profile
+    (1 for the quick profile, 2 for longer training)."""
+    cpus = cpus_per_cell or (1 if cell.profile == "quick" else 2)
+    return {"num_cpus": cpus, "num_gpus": 1 if cell.device.startswith("cuda") else 0}
+
+
+def run_ray(sweep: Sweep, todo: list[Plan]) -> list[dict]:
+    import ray
+
+    cache = os.environ.get("BENCH_CACHE")
+    if not ray.is_initialized():
+        env = {"env_vars": {"BENCH_CACHE": cache}} if cache else None
+        kwargs = {"address": sweep.address} if sweep.address else {"num_cpus": cores()}
+        try:
+            ray.init(runtime_env=env, log_to_driver=False, **kwargs)
+        except Exception as exc:
+            raise BenchError(f"--executor ray: cannot start or reach Ray"
+                             f"{' at ' + sweep.address if sweep.address else ''}: {one_line(exc)}") from None
+    remote = ray.remote(run_cell_shipped)
+    track = Progress(len(todo), max(1, int(ray.cluster_resources().get("CPU", 1))), {})
+    pending = {}
+    for p in todo:
+        res = cell_resources(p.cell, sweep.cpus_per_cell)
+        ref = remote.options(**res).remote(p.cell, sweep.n_boot, res["num_cpus"], sweep.cache_dir)
+        pending[ref] = p
+    outcomes = []
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        p = pending.pop(ready[0])
+        log = log_path(sweep, p)
+        try:
+            outcome = ray.get(ready[0])
+            receive_files(outcome.pop("files"), Path(sweep.out))
+            log.parent.mkdir(parents=True, exist_ok=True)
+            with open(log, "a") as fh:
+                fh.write(outcome.pop("log"))
+        except Exception as exc:
+            outcome = {"status": "failed", "error": f"Ray task failed: {type(exc).__name__}: {one_line(exc)}"}
+        outcomes.append(_record(track, p, outcome, log))
+    return outcomes
+
+
+def sweep_from_args(args) -> tuple[Sweep, bool]:
+    """The Sweep of `bench sweep` arguments (a FILE, or the grid on the command line)."""
+    grid_given = any(getattr(args, k) is not None for k in ("models", "datasets", "seeds", "set_grid"))
+    settings = {}
+    if args.file:
+        if grid_given or args.set:
+            raise BenchError("bench sweep FILE: give the grid either in the file or on the command line, not both")
+        cells, settings = read_sweep_file(args.file)
+    else:
+        if args.models is None:
+            raise BenchError("bench sweep: give a sweep FILE or --models a,b (with --datasets, --seeds, ...)")
+        from benchmark.cli import parse_sets
+
+        spec = {"models": args.models, "datasets": args.datasets or "sim-us101", "seeds": args.seeds or "0",
+                "set": parse_sets(args.set), "set_grid": parse_set_grid(args.set_grid),
+                "protocol": args.protocol or "deo2018", "profile": args.profile or "quick",
+                "device": args.device or "cpu", "train_fraction": args.train_fraction or 1.0}
+        if args.data_dir:
+            spec["data_dir"] = args.data_dir
+        cells = expand(spec)
+    for name, value in (("out", args.out), ("bootstrap", args.bootstrap), ("executor", args.executor),
+                        ("workers", args.workers), ("address", args.address), ("cache_dir", args.cache_dir),
+                        ("cpus_per_cell", args.cpus_per_cell)):
+        if value is not None:
+            settings[name] = value
+    try:
+        sweep = Sweep(cells=cells, out=Path(settings.get("out", "runs")), n_boot=int(settings.get("bootstrap", 200)),
+                      executor=str(settings.get("executor", "local")), workers=int(settings.get("workers", 1)),
+                      address=settings.get("address"), cache_dir=settings.get("cache_dir"),
+                      cpus_per_cell=settings.get("cpus_per_cell"), logs=args.logs)
+    except (TypeError, ValueError) as exc:
+        raise BenchError(f"bench sweep: bad setting ({exc})") from None
+    return sweep, args.dry_run

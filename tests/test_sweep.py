@@ -1,0 +1,190 @@
+"""`bench sweep`: grid expansion, the local and Ray executors against serial `bench run` calls,
+failing cells, reruns and a driver killed mid-sweep."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmark.cli import main
+from benchmark.errors import BenchError
+from benchmark.sweep import Cell, Sweep, expand, parse_seeds, read_sweep_file, run_sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+IMM = {"immkf.max_evals": "3", "immkf.fit_samples": "50"}        # a cheap IMM-KF fit
+METRIC_KEYS = ("config_key", "splits", "per_vehicle", "samples", "horizons_s", "protocol", "model_options")
+
+
+def grid_args(data_dir, out, models="cv,immkf", seeds="0,1"):
+    args = ["--models", models, "--datasets", "ngsim", "--data-dir", str(data_dir), "--seeds", seeds,
+            "--out", str(out), "--bootstrap", "20", "--no-progress"]
+    for key, value in IMM.items() if "immkf" in models else ():
+        args += ["--set", f"{key}={value}"]
+    return args
+
+
+def serial_runs(data_dir, out, cells):
+    """`bench run` once per cell, as a shell loop would."""
+    for model, seed in cells:
+        sets = [a for k, v in IMM.items() if k.startswith(model + ".") for a in ("--set", f"{k}={v}")]
+        assert main(["run", "--models", model, "--dataset", "ngsim", "--data-dir", str(data_dir), "--seed",
+                     str(seed), "--out", str(out), "--bootstrap", "20", "--no-progress"] + sets) == 0
+
+
+def assert_same_results(a: Path, b: Path):
+    names = sorted(p.name for p in a.glob("*.json"))
+    assert names and names == sorted(p.name for p in b.glob("*.json"))
+    for name in names:
+        ra, rb = json.loads((a / name).read_text()), json.loads((b / name).read_text())
+        for key in METRIC_KEYS:
+            assert json.dumps(ra[key], sort_keys=True) == json.dumps(rb[key], sort_keys=True), (name, key)
+        preds_a, preds_b = a / ra["predictions"], b / rb["predictions"]
+        arrays = sorted(p.name for p in preds_a.glob("*.npy"))
+        assert arrays == sorted(p.name for p in preds_b.glob("*.npy"))
+        for array in arrays:
+            assert (preds_a / array).read_bytes() == (preds_b / array).read_bytes(), (name, array)
+
+
+FOUR = [("cv", 0), ("cv", 1), ("immkf", 0), ("immkf", 1)]
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory):
+    """Serial results of the four cells, computed once for the executor tests."""
+    from tests.ngsim_fixture import standard_fixture
+
+    base = tmp_path_factory.mktemp("serial")
+    (base / "ngsim").mkdir()
+    standard_fixture(base / "ngsim")
+    before = os.environ.get("BENCH_CACHE")
+    os.environ["BENCH_CACHE"] = str(base / "cache")
+    try:
+        serial_runs(base / "ngsim", base / "runs", FOUR)
+    finally:
+        os.environ.pop("BENCH_CACHE") if before is None else os.environ.__setitem__("BENCH_CACHE", before)
+    return base
+
+
+def test_seeds_and_grid_expansion():
+    assert parse_seeds("0-4") == [0, 1, 2, 3, 4] and parse_seeds("0,2") == [0, 2] and parse_seeds([3]) == [3]
+    for bad in ("-1", "x", "3-1", ""):
+        with pytest.raises(BenchError, match="--seeds"):
+            parse_seeds(bad)
+    cells = expand({"models": "cv,immkf", "datasets": "ngsim", "seeds": "0-1", "set": {"immkf.max_evals": "3"},
+                    "set_grid": {"horizon": ["point", "window"]}})
+    assert len(cells) == 8
+    assert {c.sets for c in cells if c.model == "cv"} == {(("horizon", "point"),), (("horizon", "window"),)}
+    assert all(("immkf.max_evals", "3") in c.sets for c in cells if c.model == "immkf")
+    with pytest.raises(BenchError, match="no model of this grid is named 'bat'"):
+        expand({"models": "cv", "set": {"bat.epochs": "1"}})
+    with pytest.raises(BenchError, match="only with one dataset"):
+        expand({"models": "cv", "datasets": "ngsim,highd", "data_dir": "x"})
+
+
+def test_sweep_file_grids_and_errors(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text('dataset = "ngsim"\nprofile = "quick"\nout = "o"\n'
+                    '[[grid]]\nmodels = ["cv"]\nseeds = [0]\n[[grid]]\nmodels = ["immkf"]\nseeds = "0-2"\n')
+    cells, settings = read_sweep_file(path)
+    assert [(c.model, c.seed) for c in cells] == [("cv", 0), ("immkf", 0), ("immkf", 1), ("immkf", 2)]
+    assert settings == {"out": "o"}
+    path.write_text('modles = ["cv"]\n')
+    with pytest.raises(BenchError, match="unknown key"):
+        read_sweep_file(path)
+    path.write_text('models = [\n')
+    with pytest.raises(BenchError, match="not valid TOML"):
+        read_sweep_file(path)
+
+
+def test_committed_converge_sweep_file_reads():
+    cells, settings = read_sweep_file(ROOT / "leaderboards" / "sweeps" / "converge.toml")
+    got = sorted((c.model, c.seed) for c in cells)
+    assert got == sorted([("cv", 0), ("immkf", 0), ("slstm", 0), ("cslstm-m", 0)]
+                         + [(m, s) for m in ("cslstm", "bat") for s in (0, 1, 2)])
+    assert {(c.dataset, c.protocol, c.profile) for c in cells} == {("sim-us101", "deo2018", "converge")}
+    assert settings["out"] == "leaderboards/runs"
+
+
+def test_local_two_workers_equal_serial_runs_and_rerun_skips(serial, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert main(["sweep"] + grid_args(serial / "ngsim", out) + ["--workers", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "4 to run" in printed and "[4 done, 0 running, 0 failed, 0 waiting]" in printed
+    assert_same_results(out, serial / "runs")
+    assert len(list((out / "logs").glob("*.log"))) == 4
+    stamps = {p.name: p.stat().st_mtime_ns for p in out.glob("*.json")}
+    assert main(["sweep"] + grid_args(serial / "ngsim", out) + ["--workers", "2"]) == 0
+    assert "4 already done, 0 to run" in capsys.readouterr().out
+    assert stamps == {p.name: p.stat().st_mtime_ns for p in out.glob("*.json")}
+    assert main(["sweep"] + grid_args(serial / "ngsim", out, seeds="0-2") + ["--dry-run"]) == 0
+    listing = capsys.readouterr().out
+    assert listing.count(": done") == 4 and listing.count(": to run") == 2
+    assert "6 cells: 4 done, 2 to run" in listing and "est. " in listing and "(2 previous runs)" in listing
+
+
+def test_failing_cell_is_reported_and_others_finish(ngsim_dir, tmp_path, capsys):
+    out = tmp_path / "runs"
+    cells = [Cell("cv", "ngsim", 0, data_dir=str(ngsim_dir)),
+             Cell("immkf", "ngsim", 0, (("immkf.fit_samples", "0"),), data_dir=str(ngsim_dir)),
+             Cell("cv", "ngsim", 1, data_dir=str(ngsim_dir))]
+    with pytest.raises(BenchError) as info:
+        run_sweep(Sweep(cells=cells, out=out, n_boot=10, workers=2), progress=False)
+    assert info.value.exit_code == 1 and "1 of 3 cells failed" in str(info.value)
+    err = capsys.readouterr().err
+    assert "FAILED immkf on ngsim, seed 0, immkf.fit_samples=0: immkf: the training subsample" in err
+    assert sorted(p.name for p in out.glob("*.json")) == ["ngsim__cv__deo2018__quick__seed0.json",
+                                                           "ngsim__cv__deo2018__quick__seed1.json"]
+    log = next((out / "logs").glob("*immkf*.log")).read_text()
+    assert "bench: error: immkf: the training subsample" in log
+
+
+def test_ray_local_cluster_equals_serial_runs(serial, tmp_path, capsys):
+    ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'bat-bench[ray]')")
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+                 runtime_env={"env_vars": {"BENCH_CACHE": os.environ["BENCH_CACHE"],
+                                           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}})
+    except Exception as exc:                                    # no shared memory, sandboxed sockets...
+        pytest.skip(f"Ray cannot start a local cluster on this machine: {exc}")
+    try:
+        out = tmp_path / "sweep"
+        assert main(["sweep"] + grid_args(serial / "ngsim", out) + ["--executor", "ray"]) == 0
+        assert "[4 done, 0 running, 0 failed" in capsys.readouterr().out
+    finally:
+        ray.shutdown()
+    assert_same_results(out, serial / "runs")
+    assert len(list((out / "logs").glob("*.log"))) == 4
+
+
+def test_ray_missing_names_the_extra(ngsim_dir, tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)                # as if not installed
+    assert main(["sweep"] + grid_args(ngsim_dir, tmp_path / "o", models="cv") + ["--executor", "ray"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pip install 'bat-bench[ray]'" in err
+
+
+def test_killed_driver_then_rerun_completes_the_grid(serial, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    args = [sys.executable, "-m", "benchmark.cli", "sweep"] + grid_args(serial / "ngsim", out) + ["--workers", "1"]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    driver = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(out.glob("*.json")) and time.monotonic() < deadline and driver.poll() is None:
+            time.sleep(0.05)
+    finally:
+        os.killpg(driver.pid, signal.SIGKILL)                   # the driver and its workers
+        driver.wait()
+    finished = len(list(out.glob("*.json")))
+    assert 1 <= finished < 4, "the driver was to be killed mid-sweep"
+    assert main(["sweep"] + grid_args(serial / "ngsim", out) + ["--workers", "1"]) == 0
+    assert f"{finished} already done, {4 - finished} to run" in capsys.readouterr().out
+    assert_same_results(out, serial / "runs")
+    np.testing.assert_equal(len(list(out.glob("*.preds"))), 4)
