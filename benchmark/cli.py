@@ -87,7 +87,7 @@ def cmd_leaderboard(args):
     results = load_results(runs)
     if not results:
         raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
-    for path in write_leaderboards(results, Path(args.out)):
+    for path in write_leaderboards(results, Path(args.out), reference=args.reference, n_boot=args.bootstrap):
         print(path)
 
 
@@ -288,6 +288,10 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--runs", default="leaderboards/runs",
                     help="stored results (default: the committed ones, re-rendered in place)")
     lb.add_argument("--out", default="leaderboards")
+    lb.add_argument("--reference", metavar="MODEL",
+                    help="add a paired comparison of every model against MODEL, per horizon")
+    lb.add_argument("--bootstrap", type=int, default=1000,
+                    help="bootstrap draws for intervals over seeds and for paired comparisons")
     lb.set_defaults(func=cmd_leaderboard)
 
     au = sub.add_parser("audit", help="re-score stored predictions under each evaluation convention")

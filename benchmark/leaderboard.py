@@ -142,8 +142,23 @@ def maneuver_rows(results):
     return rows
 
 
-def render_group(results: list[dict], fmt: str) -> str:
-    """The overall RMSE, maneuver-subset RMSE and NLL tables of one group, in `fmt`."""
+def render_group(results: list[dict], fmt: str, reference: str | None = None, n_boot: int = 1000) -> str:
+    """The overall RMSE, maneuver-subset RMSE and NLL tables of one group, in `fmt`.
+
+    A group that holds several seeds of one configuration is rendered seed-aware (means over
+    seeds, two-level bootstrap intervals); with `reference`, a paired-difference table follows.
+    """
+    if any(len(c) > 1 for c in seed_cells(results).values()):
+        text = render_seeded_group(results, fmt, n_boot)
+    else:
+        text = render_single_seed_group(results, fmt)
+    if reference is not None:
+        text += "\n" + render_paired(results, fmt, reference, n_boot)
+    return text
+
+
+def render_single_seed_group(results: list[dict], fmt: str) -> str:
+    """One row per result (every configuration run with one seed): today's tables."""
     tablefmt = {"md": "github", "tex": "latex_booktabs"}[fmt]
     heads = horizon_headers(results)
     n_h = len(heads)
@@ -202,17 +217,290 @@ def group_basename(key) -> str:
     return f"{dataset}__{safe_name(protocol)}__{profile}"
 
 
-def write_leaderboards(results: list[dict], out_dir: Path) -> list[Path]:
-    """Write <dataset>__<protocol>__<profile>.md and .tex per group; return the paths."""
+def write_leaderboards(results: list[dict], out_dir: Path, reference: str | None = None,
+                       n_boot: int = 1000) -> list[Path]:
+    """Write <dataset>__<protocol>__<profile>.md and .tex per group; return the paths.
+
+    With `reference`, groups that hold that model get a paired comparison against it."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    groups = group_results(results)
+    if reference is not None and not any(_is_reference(r, reference) for g in groups.values() for r in g):
+        found = sorted({label(r) for r in results})
+        raise BenchError(f"--reference {reference}: no stored result of that model; models: {', '.join(found)}")
     written = []
-    for key, group in group_results(results).items():
+    for key, group in groups.items():
+        ref = reference if reference is not None and any(_is_reference(r, reference) for r in group) else None
         for fmt in ("md", "tex"):
             path = out_dir / f"{group_basename(key)}.{fmt}"
-            text = render_group(group, fmt)
+            text = render_group(group, fmt, reference=ref, n_boot=n_boot)
             if fmt == "md":
                 text = f"# {key[0]} — {key[1]} — profile {key[2]}\n\n" + text
             path.write_text(text)
             written.append(path)
     return written
+
+
+# -- several seeds of one configuration ---------------------------------------------------------
+
+BOOT_SEED = 0           # the leaderboard's bootstrap draws are seeded: the same results, the same table
+LEVEL = 0.95
+
+
+def seed_cells(results: list[dict]) -> dict:
+    """{row label: [results of that configuration, one per seed, by seed]} in row order."""
+    cells: dict = {}
+    for r in results:
+        cells.setdefault(label(r), []).append(r)
+    for lab, cell in cells.items():
+        seeds = [r["seed"] for r in cell]
+        if len(set(seeds)) != len(seeds):
+            raise BenchError(f"{lab}: two stored results with seed {max(set(seeds), key=seeds.count)} in one table "
+                             "(the same configuration stored twice under different names?)")
+    return {lab: sorted(cell, key=lambda r: r["seed"]) for lab, cell in cells.items()}
+
+
+def _is_reference(result, reference: str) -> bool:
+    return label(result) == reference
+
+
+def seeds_text(seeds: list) -> str:
+    """'1 seed' / '3 (0–2)' / '2 (0, 5)'."""
+    seeds = sorted(seeds)
+    if len(seeds) == 1:
+        return "1 seed"
+    if seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{len(seeds)} ({seeds[0]}–{seeds[-1]})"
+    return f"{len(seeds)} ({', '.join(map(str, seeds))})"
+
+
+def vehicle_table(results: list[dict]):
+    """(vehicles (V,), sq (S, V, C), count (S, V, C), horizon column indices, rule) of the results
+    of one or more cells on one test set, every result's per-vehicle sums on the union of vehicles."""
+    import numpy as np
+
+    for r in results:
+        if "per_vehicle" not in r:
+            raise BenchError(f"{label(r)} seed {r['seed']} ({r['dataset']}): the result stores no per-vehicle error "
+                             "sums, which intervals over seeds and paired comparisons need; rerun it with the "
+                             "current `bench run` (or `bench rescore` where its predictions are stored)")
+    steps = results[0]["per_vehicle"]["steps"]
+    if any(r["per_vehicle"]["steps"] != steps for r in results):
+        raise BenchError("results of one table store per-vehicle sums over different steps")
+    vehicles = np.unique(np.concatenate([np.asarray(r["per_vehicle"]["vehicle"], np.int64) for r in results]))
+    sq = np.zeros((len(results), len(vehicles), len(steps)))
+    count = np.zeros((len(results), len(vehicles), len(steps)))
+    for i, r in enumerate(results):
+        pos = np.searchsorted(vehicles, np.asarray(r["per_vehicle"]["vehicle"], np.int64))
+        sq[i, pos] = np.asarray(r["per_vehicle"]["sq_err"], float).reshape(len(pos), len(steps))
+        count[i, pos] = np.asarray(r["per_vehicle"]["count"], float).reshape(len(pos), len(steps))
+    columns = [steps.index(h) for h in results[0]["protocol"]["horizon_steps"]]
+    return vehicles, sq, count, columns, results[0]["protocol"]["horizon"]
+
+
+def _rmse(sq_sum, count, columns, rule):
+    """Horizon RMSE from summed squared errors and counts over the stored steps (last axis)."""
+    import numpy as np
+
+    from benchmark import metrics
+
+    per_step = metrics.rmse_from_sums(sq_sum, count)
+    if rule == "point":
+        return per_step[..., columns]
+    return np.apply_along_axis(lambda row: metrics.at_horizons(row, columns, rule), -1, per_step)
+
+
+def seed_bootstrap(results: list[dict], n_boot: int = 1000, seed: int = BOOT_SEED, level: float = LEVEL):
+    """Mean horizon RMSE over the seeds of one configuration, with a two-level percentile bootstrap
+    interval: per draw, the S seeds are resampled with replacement, then the V test vehicles (one
+    weight vector shared by the drawn seeds), and the draw is the mean over the drawn seeds of each
+    one's RMSE under those vehicle weights. Returns (mean, low, high), each (H,)."""
+    import numpy as np
+
+    from benchmark import metrics
+
+    _, sq, count, columns, rule = vehicle_table(results)
+    mean = np.mean([r["splits"]["overall"]["rmse_m"] for r in results], axis=0, dtype=float)
+    rng = np.random.default_rng(seed)
+    n_seeds, n_veh = sq.shape[0], sq.shape[1]
+    draws = np.empty((n_boot, len(columns)))
+    for b in range(n_boot):
+        pick = rng.integers(0, n_seeds, n_seeds)
+        weights = np.bincount(rng.integers(0, n_veh, n_veh), minlength=n_veh).astype(float)
+        draws[b] = _rmse(weights @ sq[pick], weights @ count[pick], columns, rule).mean(0)
+    low, high = metrics._interval(draws, level)
+    return mean, low, high
+
+
+def paired_bootstrap(results_a: list[dict], results_b: list[dict], n_boot: int = 1000, seed: int = BOOT_SEED,
+                     level: float = LEVEL):
+    """Mean-over-seeds RMSE of configuration A minus that of B per horizon on the same test
+    vehicles, with a paired percentile interval: per draw, A's seeds and B's seeds are resampled
+    (independently: they are separate trainings), then the test vehicles once for both.
+    Returns (diff, low, high), each (H,)."""
+    import numpy as np
+
+    from benchmark import metrics
+
+    _, sq, count, columns, rule = vehicle_table(results_a + results_b)
+    n_a, n_b, n_veh = len(results_a), len(results_b), sq.shape[1]
+    ones = np.ones(n_veh)
+    full = _rmse(ones @ sq, ones @ count, columns, rule)            # (S_a + S_b, H)
+    diff = full[:n_a].mean(0) - full[n_a:].mean(0)
+    rng = np.random.default_rng(seed)
+    draws = np.empty((n_boot, len(columns)))
+    for b in range(n_boot):
+        pick_a = rng.integers(0, n_a, n_a)
+        pick_b = n_a + rng.integers(0, n_b, n_b)
+        weights = np.bincount(rng.integers(0, n_veh, n_veh), minlength=n_veh).astype(float)
+        draws[b] = (_rmse(weights @ sq[pick_a], weights @ count[pick_a], columns, rule).mean(0)
+                    - _rmse(weights @ sq[pick_b], weights @ count[pick_b], columns, rule).mean(0))
+    low, high = metrics._interval(draws, level)
+    return diff, low, high
+
+
+def _all_seeds(results) -> str:
+    seeds = sorted({r["seed"] for r in results})
+    return ", ".join(map(str, seeds))
+
+
+def seeded_caption(results: list[dict], what: str, units: str, n_boot: int) -> str:
+    """The caption of a seed-aware table: conventions, method and seeds."""
+    r = results[0]
+    p = r["protocol"]
+    n = r["splits"]["overall"]["n"]
+    per_model = "; ".join(f"{lab}: {seeds_text([x['seed'] for x in cell])}"
+                          for lab, cell in seed_cells(results).items())
+    return (f"{what} on {r['dataset']} — protocol {p['name']} (error frame {p['error_frame']}, "
+            f"horizon {p['horizon']}, mode {p['mode']}, t_h {p['hist_frames'] / p['rate_hz']:g} s, "
+            f"t_f {p['fut_frames'] / p['rate_hz']:g} s), profile {r['profile']}, seeds {_all_seeds(results)}; "
+            f"{units}; test samples per horizon N = {', '.join(map(str, n))}; seeds per model — {per_model}.")
+
+
+def _interval_text(mean, low, high, digits=2):
+    return f"{_fmt(mean, digits)} [{_fmt(low, digits)}, {_fmt(high, digits)}]"
+
+
+def _none(values):
+    import numpy as np
+
+    return [None if v is None or not np.isfinite(v) else float(v) for v in values]
+
+
+def _mean_over(cell, split, key):
+    import numpy as np
+
+    rows = [[np.nan if v is None else v for v in r["splits"][split][key]] for r in cell]
+    return _none(np.mean(np.asarray(rows, float), axis=0))
+
+
+def render_seeded_group(results: list[dict], fmt: str, n_boot: int = 1000) -> str:
+    """Tables of a group holding several seeds of a configuration: one row per configuration,
+    the mean over its seeds; the overall RMSE with a 95% interval over seeds and test vehicles
+    (two-level bootstrap), a single-seed row with its vehicle bootstrap."""
+    tablefmt = {"md": "github", "tex": "latex_booktabs"}[fmt]
+    cells = seed_cells(results)
+    heads = horizon_headers(results)
+    dataset = results[0]["dataset"]
+    n_h = len(heads)
+    parts = []
+
+    def emit(title, cap, headers, rows):
+        table = tabulate(rows, headers=headers, tablefmt=tablefmt, disable_numparse=True)
+        if fmt == "tex":
+            table = _tex_bold(table)
+            parts.append(f"% {title}\n\\begin{{table}}[t]\n\\centering\n\\caption{{{_tex_escape(cap)}}}\n"
+                         f"{table}\n\\end{{table}}\n")
+        else:
+            parts.append(f"### {title}\n\n{cap}\n\n{table}\n")
+
+    def bold_means(means):
+        best = [min((m[c] for m in means if m[c] is not None), default=None) for c in range(n_h)]
+        return [[m[c] is not None and m[c] == best[c] and len(means) > 1 for c in range(n_h)] for m in means]
+
+    def n_row(split, lead):
+        return lead + [str(n) for n in results[0]["splits"][split]["n"]]
+
+    runs = f"{len(results)} runs"
+    means, intervals = [], []
+    for cell in cells.values():
+        if len(cell) > 1:
+            mean, low, high = seed_bootstrap(cell, n_boot)
+            means.append(_none(mean))
+            intervals.append((_none(low), _none(high)))
+        else:
+            ci = cell[0]["splits"]["overall"].get("rmse_ci95", [[None] * n_h, [None] * n_h])
+            means.append(list(cell[0]["splits"]["overall"]["rmse_m"]))
+            intervals.append((ci[0], ci[1]))
+    bold = bold_means(means)
+    rows = []
+    for (lab, cell), mean, (low, high), marks in zip(cells.items(), means, intervals, bold):
+        texts = [_interval_text(m, lo, hi) for m, lo, hi in zip(mean, low, high)]
+        rows.append([lab, seeds_text([r["seed"] for r in cell])]
+                    + [f"**{t}**" if b else t for t, b in zip(texts, marks)])
+    rows.append(n_row("overall", ["N (test samples)", runs]))
+    rows += [[r[0], "–"] + [_fmt(v) for v in r[1:]] for r in reported_overall(dataset, n_h)]
+    method = (f"mean over seeds [95% interval: two-level percentile bootstrap, {n_boot} draws resampling the "
+              "seeds, then the test vehicles, so it covers training randomness and the test sample; a "
+              "1-seed row keeps its run's vehicle cluster bootstrap, which covers the test sample only]")
+    emit("RMSE per horizon (overall)",
+         seeded_caption(results, "RMSE", f"metres, {method}; reported rows are the paper's numbers under its "
+                        "own conventions, not ranked", n_boot),
+         ["model", "seeds"] + heads, rows)
+
+    rows = []
+    for split in SUBSETS:
+        block = [(lab, cell, _mean_over(cell, split, "rmse_m")) for lab, cell in cells.items()]
+        for (lab, cell, mean), marks in zip(block, bold_means([b[2] for b in block])):
+            rows.append([split, lab, seeds_text([r["seed"] for r in cell])]
+                        + [f"**{_fmt(v)}**" if m else _fmt(v) for v, m in zip(mean, marks)])
+        rows.append(n_row(split, [split, "N (test samples)", runs]))
+    rows += [[r[0], r[1], "–"] + [_fmt(v) for v in r[2:]] for r in reported_maneuver(dataset, n_h)]
+    counts = "; ".join(f"{s}: N = {', '.join(map(str, results[0]['splits'][s]['n']))}" for s in SUBSETS)
+    emit("RMSE per horizon on the maneuver subsets",
+         seeded_caption(results, "RMSE by maneuver subset", "metres, mean over seeds", n_boot)
+         + f" Subset sizes per horizon — {counts}.", ["subset", "model", "seeds"] + heads, rows)
+
+    block = [(lab, cell, _mean_over(cell, "overall", "nll")) for lab, cell in cells.items()]
+    rows = [[lab, seeds_text([r["seed"] for r in cell])] + [f"**{_fmt(v)}**" if m else _fmt(v)
+                                                            for v, m in zip(mean, marks)]
+            for (lab, cell, mean), marks in zip(block, bold_means([b[2] for b in block]))]
+    rows.append(n_row("overall", ["N (test samples)", runs]))
+    emit("NLL per horizon (overall)",
+         seeded_caption(results, "Negative log-likelihood", "nats, densities in m^-2 (NLL in feet = NLL in metres "
+                        "+ 2.376), mean over seeds", n_boot), ["model", "seeds"] + heads, rows)
+    return "\n".join(parts)
+
+
+def render_paired(results: list[dict], fmt: str, reference: str, n_boot: int = 1000) -> str:
+    """RMSE of every configuration minus the reference's, per horizon, with a paired interval over
+    the same seeds and test vehicles; '*' marks a horizon where the interval excludes 0."""
+    tablefmt = {"md": "github", "tex": "latex_booktabs"}[fmt]
+    cells = seed_cells(results)
+    ref = cells[reference]
+    rows = []
+    for lab, cell in cells.items():
+        if lab == reference:
+            continue
+        diff, low, high = (_none(v) for v in paired_bootstrap(cell, ref, n_boot))
+        texts = []
+        for d, lo, hi in zip(diff, low, high):
+            if d is None or lo is None or hi is None:
+                texts.append("–")
+                continue
+            mark = " *" if lo > 0 or hi < 0 else ""
+            texts.append(f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]{mark}")
+        rows.append([lab, seeds_text([r["seed"] for r in cell])] + texts)
+    rows.append([f"{reference} (reference)", seeds_text([r["seed"] for r in ref])]
+                + ["–"] * len(horizon_headers(results)))
+    title = f"RMSE difference to {reference} per horizon (overall)"
+    cap = seeded_caption(results, f"RMSE of each model minus that of {reference}", (
+        f"metres, negative = better than {reference}; mean over each model's seeds [95% interval: paired "
+        f"percentile bootstrap, {n_boot} draws resampling each model's seeds and then the test vehicles, "
+        "the same vehicles for both models]; * = separable (the interval excludes 0)"), n_boot)
+    table = tabulate(rows, headers=["model", "seeds"] + horizon_headers(results), tablefmt=tablefmt,
+                     disable_numparse=True)
+    if fmt == "tex":
+        return (f"% {title}\n\\begin{{table}}[t]\n\\centering\n\\caption{{{_tex_escape(cap)}}}\n{table}\n"
+                "\\end{table}\n")
+    return f"### {title}\n\n{cap}\n\n{table}\n"
