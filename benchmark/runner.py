@@ -21,8 +21,15 @@ from benchmark.contracts import FitContext, random_fraction
 from benchmark.errors import BadInput, BenchError
 from benchmark.predictions import PredictionWriter, preds_dir
 from benchmark.protocol import canonical_field, with_overrides
-from benchmark.results import (code_identity, config_key, provenance, result_path, variant_label, vehicle_sums,
-                               write_json)
+from benchmark.results import (
+    code_identity,
+    config_key,
+    provenance,
+    result_path,
+    variant_label,
+    vehicle_sums,
+    write_json,
+)
 from benchmark.scoring import SampleScores, score_batch, summarise
 from benchmark.windowing import split_sets
 

@@ -10,7 +10,7 @@ import pytest
 
 from benchmark.cli import main
 from benchmark.errors import BenchError
-from benchmark.leaderboard import paired_bootstrap, render_group, seed_bootstrap, write_leaderboards
+from benchmark.leaderboard import paired_bootstrap, render_group, seed_bootstrap
 from benchmark.protocol import SUBSETS
 
 HORIZON_STEPS = [4, 9]
@@ -22,7 +22,8 @@ def hand_result(model, seed, per_vehicle_sq, counts=None):
     sq_tot = [sum(v[h] for v in per_vehicle_sq) for h in range(2)]
     n_tot = [sum(c[h] for c in counts) for h in range(2)]
     rmse = [round(math.sqrt(s / n), 6) for s, n in zip(sq_tot, n_tot)]
-    split = {"n": n_tot, "n_samples": 6, "rmse_m": rmse, "rmse_ci95": [[r - 0.1 for r in rmse], [r + 0.1 for r in rmse]],
+    ci = [[r - 0.1 for r in rmse], [r + 0.1 for r in rmse]]
+    split = {"n": n_tot, "n_samples": 6, "rmse_m": rmse, "rmse_ci95": ci,
              "nll": [1.0 + seed, 2.0], "sums": {}}
     return {"kind": "bench-result", "model": model, "variant": "", "dataset": "toy", "seed": seed,
             "profile": "quick", "horizons_s": [1.0, 2.0],

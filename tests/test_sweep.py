@@ -147,9 +147,9 @@ def test_failing_cell_is_reported_and_others_finish(ngsim_dir, tmp_path, capsys)
 def test_ray_local_cluster_equals_serial_runs(serial, tmp_path, capsys):
     ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'bat-bench[ray]')")
     try:
+        path = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-                 runtime_env={"env_vars": {"BENCH_CACHE": os.environ["BENCH_CACHE"],
-                                           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}})
+                 runtime_env={"env_vars": {"BENCH_CACHE": os.environ["BENCH_CACHE"], "PYTHONPATH": path}})
     except Exception as exc:                                    # no shared memory, sandboxed sockets...
         pytest.skip(f"Ray cannot start a local cluster on this machine: {exc}")
     try:
