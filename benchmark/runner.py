@@ -215,6 +215,7 @@ def run_model(cfg, name, protocol, options, splits, meta, key, path) -> dict:
         "train_seconds": round(train_seconds, 3), "eval_seconds": round(eval_seconds, 3),
         "code": code_identity(cls, registry.dataset(cfg.dataset)),
         "per_vehicle": vehicle_sums(scores, protocol),
+        "training": predictor.training_report(),
         "provenance": provenance(),
         "predictions": preds_dir(path).name,
     }
