@@ -230,6 +230,10 @@ def _resolved(cell: Cell):
     from benchmark.protocol import with_overrides
     from benchmark.runner import sort_overrides
 
+    from benchmark.training import PROFILES
+
+    if cell.profile not in PROFILES:
+        raise BenchError(f"unknown profile '{cell.profile}'; valid profiles: {', '.join(PROFILES)}")
     model_cls = registry.model(cell.model)
     adapter = registry.dataset(cell.dataset)
     if not adapter.available:
@@ -287,16 +291,23 @@ def plan(sweep: Sweep, dry_run: bool = False) -> list[Plan]:
 
 
 def add_estimates(plans: list[Plan], previous: list[dict]):
-    """Each plan's cost from previous results of the same model and dataset (same profile first)."""
+    """Each plan's cost: the median train + eval time of previous results of the same model,
+    dataset and profile. Without one, `estimate_from` names what another profile took (not
+    counted as an estimate: profiles differ by orders of magnitude)."""
+    def seconds(rs):
+        secs = sorted(float(r.get("train_seconds", 0)) + float(r.get("eval_seconds", 0)) for r in rs)
+        return secs[len(secs) // 2]
+
     for p in plans:
         same = [r for r in previous if r.get("model") == p.cell.model and r.get("dataset") == p.cell.dataset]
         exact = [r for r in same if r.get("profile") == p.cell.profile]
-        pool = exact or same
-        if pool:
-            secs = sorted(float(r.get("train_seconds", 0)) + float(r.get("eval_seconds", 0)) for r in pool)
-            p.estimate_s = secs[len(secs) // 2]
-            p.estimate_from = (f"{len(pool)} previous run{'s' if len(pool) > 1 else ''}"
-                               + ("" if exact else f", profile {pool[0].get('profile')}"))
+        if exact:
+            p.estimate_s = seconds(exact)
+            p.estimate_from = f"{len(exact)} previous run{'s' if len(exact) > 1 else ''}"
+        elif same:
+            others = sorted({r.get("profile") for r in same})
+            took = [f"{o} took {fmt_seconds(seconds([r for r in same if r.get('profile') == o]))}" for o in others]
+            p.estimate_from = ", ".join(took)
 
 
 def previous_results(*dirs) -> list[dict]:
@@ -329,17 +340,27 @@ def describe(plans: list[Plan], workers: int) -> str:
     lines = []
     for i, p in enumerate(plans, 1):
         state = {True: "done", False: "to run", None: "result exists (data not fingerprinted in a dry run)"}[p.done]
-        est = "" if p.done else (f"  est. {fmt_seconds(p.estimate_s)} ({p.estimate_from})" if p.estimate_s is not None
-                                 else "  est. unknown (no previous run of this model on this dataset)")
+        if p.done:
+            est = ""
+        elif p.estimate_s is not None:
+            est = f"  est. {fmt_seconds(p.estimate_s)} ({p.estimate_from})"
+        else:
+            est = (f"  est. unknown (no {p.cell.profile} run of this model on this dataset yet"
+                   + (f"; {p.estimate_from})" if p.estimate_from else ")"))
         lines.append(f"{i:>3}. {p.cell.label()} [{p.cell.protocol}, {p.cell.profile}] -> {p.path.name}: {state}{est}")
     todo = [p for p in plans if not p.done]
     known = [p.estimate_s for p in todo if p.estimate_s is not None]
     total = sum(known)
-    lines.append(f"{len(plans)} cells: {sum(1 for p in plans if p.done)} done, {len(todo)} to run; "
-                 f"estimated {fmt_seconds(total)} of work"
-                 + (f" for the {len(known)} with an estimate" if len(known) != len(todo) else "")
-                 + f", about {fmt_seconds(total / max(1, workers))} wall time on {workers} worker"
-                 + ("s" if workers > 1 else ""))
+    head = f"{len(plans)} cells: {sum(1 for p in plans if p.done)} done, {len(todo)} to run"
+    if todo and not known:
+        lines.append(f"{head}; no estimate (no previous run of their model, dataset and profile in the --out)")
+    elif todo:
+        lines.append(f"{head}; estimated {fmt_seconds(total)} of work"
+                     + (f" for the {len(known)} with an estimate" if len(known) != len(todo) else "")
+                     + f", about {fmt_seconds(total / max(1, workers))} wall time on {workers} worker"
+                     + ("s" if workers > 1 else ""))
+    else:
+        lines.append(f"{head}.")
     return "\n".join(lines)
 
 
