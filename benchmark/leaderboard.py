@@ -284,16 +284,24 @@ def vehicle_table(results: list[dict]):
             raise BenchError(f"{label(r)} seed {r['seed']} ({r['dataset']}): the result stores no per-vehicle error "
                              "sums, which intervals over seeds and paired comparisons need; rerun it with the "
                              "current `bench run` (or `bench rescore` where its predictions are stored)")
+    from benchmark.results import read_vehicle_sums
+
     steps = results[0]["per_vehicle"]["steps"]
     if any(r["per_vehicle"]["steps"] != steps for r in results):
         raise BenchError("results of one table store per-vehicle sums over different steps")
-    vehicles = np.unique(np.concatenate([np.asarray(r["per_vehicle"]["vehicle"], np.int64) for r in results]))
+    parsed = []
+    for r in results:
+        try:
+            parsed.append(read_vehicle_sums(r["per_vehicle"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BenchError(f"{label(r)} seed {r['seed']}: unreadable per-vehicle sums ({exc})") from None
+    vehicles = np.unique(np.concatenate([p[0] for p in parsed]))
     sq = np.zeros((len(results), len(vehicles), len(steps)))
     count = np.zeros((len(results), len(vehicles), len(steps)))
-    for i, r in enumerate(results):
-        pos = np.searchsorted(vehicles, np.asarray(r["per_vehicle"]["vehicle"], np.int64))
-        sq[i, pos] = np.asarray(r["per_vehicle"]["sq_err"], float).reshape(len(pos), len(steps))
-        count[i, pos] = np.asarray(r["per_vehicle"]["count"], float).reshape(len(pos), len(steps))
+    for i, (ids, sq_i, count_i) in enumerate(parsed):
+        pos = np.searchsorted(vehicles, ids)
+        sq[i, pos] = sq_i
+        count[i, pos] = count_i
     columns = [steps.index(h) for h in results[0]["protocol"]["horizon_steps"]]
     return vehicles, sq, count, columns, results[0]["protocol"]["horizon"]
 

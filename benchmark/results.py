@@ -56,11 +56,11 @@ def config_key(model, dataset, protocol: dict, profile, seed, data_fingerprint, 
 def vehicle_sums(scores, protocol) -> dict:
     """Compact per-vehicle error sums of the overall test set, for bootstraps across results.
 
-    {"vehicle": [V cluster ids], "steps": [the future steps the horizon rule reads],
-    "sq_err": [V x len(steps)] summed squared errors, "count": [V x len(steps)] valid samples}.
-    The 'point' rule reads the horizon steps only; 'window' every step up to the last horizon.
-    A horizon RMSE is sqrt(sum sq_err / sum count) over the (weighted) vehicles, per step, then
-    reduced to horizons with the protocol's rule.
+    {"steps": [the future steps the horizon rule reads], "rows": one string per test vehicle,
+    "<vehicle id> <summed squared error per step...> <valid samples per step...>"}. The 'point'
+    rule reads the horizon steps only; 'window' every step up to the last horizon. A horizon RMSE
+    is sqrt(sum sq_err / sum count) over the (weighted) vehicles per step, then reduced to horizons
+    with the protocol's rule. One line per vehicle keeps the result file small.
     """
     import numpy as np
 
@@ -74,9 +74,22 @@ def vehicle_sums(scores, protocol) -> dict:
     count_sum = np.zeros((len(vehicles), len(steps)), np.int64)
     np.add.at(sq_sum, cluster, sq)
     np.add.at(count_sum, cluster, count)
-    return {"vehicle": [int(v) for v in vehicles], "steps": steps,
-            "sq_err": [[float(f"{v:.9g}") for v in row] for row in sq_sum],
-            "count": count_sum.tolist()}
+    rows = [" ".join([str(int(v))] + [f"{x:.9g}" for x in sq_row] + [str(int(c)) for c in c_row])
+            for v, sq_row, c_row in zip(vehicles, sq_sum, count_sum)]
+    return {"steps": steps, "rows": rows}
+
+
+def read_vehicle_sums(per_vehicle: dict):
+    """(vehicle ids (V,) int64, sq_err (V, C), count (V, C)) of a result's `per_vehicle`."""
+    import numpy as np
+
+    n = len(per_vehicle["steps"])
+    parts = [row.split() for row in per_vehicle["rows"]]
+    if any(len(p) != 1 + 2 * n for p in parts):
+        raise ValueError(f"per-vehicle rows must hold a vehicle id and 2 x {n} numbers")
+    vehicles = np.array([int(p[0]) for p in parts], np.int64)
+    values = np.array([[float(x) for x in p[1:]] for p in parts], float).reshape(len(parts), 2 * n)
+    return vehicles, values[:, :n], values[:, n:]
 
 
 def variant_label(options: dict, train_fraction: float) -> str:

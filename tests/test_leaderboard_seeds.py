@@ -12,8 +12,10 @@ from benchmark.cli import main
 from benchmark.errors import BenchError
 from benchmark.leaderboard import paired_bootstrap, render_group, seed_bootstrap
 from benchmark.protocol import SUBSETS
+from benchmark.results import read_vehicle_sums
 
 HORIZON_STEPS = [4, 9]
+VEHICLES = [11, 12, 13]
 
 
 def hand_result(model, seed, per_vehicle_sq, counts=None):
@@ -30,17 +32,17 @@ def hand_result(model, seed, per_vehicle_sq, counts=None):
             "protocol": {"name": "deo2018", "error_frame": "cartesian", "horizon": "point", "mode": "predicted",
                          "hist_frames": 30, "fut_frames": 50, "rate_hz": 10, "horizon_steps": HORIZON_STEPS},
             "splits": {"overall": split} | {s: split for s in SUBSETS},
-            "per_vehicle": {"vehicle": [11, 12, 13], "steps": HORIZON_STEPS, "sq_err": per_vehicle_sq,
-                            "count": counts}}
+            "per_vehicle": {"steps": HORIZON_STEPS, "rows": [" ".join(map(str, [v] + sq + c))
+                                                             for v, sq, c in zip(VEHICLES, per_vehicle_sq, counts)]},
+            "_sq": per_vehicle_sq, "_count": counts}
 
 
 def rmse_by_loops(result, weights):
     """Horizon RMSE of one result under vehicle weights {vehicle: weight}, by plain loops."""
-    pv = result["per_vehicle"]
     out = []
-    for h in range(len(pv["steps"])):
-        sq = sum(weights[v] * pv["sq_err"][i][h] for i, v in enumerate(pv["vehicle"]))
-        n = sum(weights[v] * pv["count"][i][h] for i, v in enumerate(pv["vehicle"]))
+    for h in range(len(HORIZON_STEPS)):
+        sq = sum(weights[v] * result["_sq"][i][h] for i, v in enumerate(VEHICLES))
+        n = sum(weights[v] * result["_count"][i][h] for i, v in enumerate(VEHICLES))
         out.append(math.sqrt(sq / n))
     return out
 
@@ -150,9 +152,9 @@ def test_runner_per_vehicle_sums_add_up_to_the_split_sums(ngsim_dir, tmp_path):
     (path,) = (tmp_path / "r").glob("*.json")
     result = json.loads(path.read_text())
     pv, overall = result["per_vehicle"], result["splits"]["overall"]
-    assert pv["steps"] == result["protocol"]["horizon_steps"] and len(pv["vehicle"]) == overall["n_vehicles"]
-    sq = np.asarray(pv["sq_err"]).sum(0)
-    count = np.asarray(pv["count"]).sum(0)
+    vehicles, sq, count = read_vehicle_sums(pv)
+    assert pv["steps"] == result["protocol"]["horizon_steps"] and len(vehicles) == overall["n_vehicles"]
+    sq, count = sq.sum(0), count.sum(0)
     np.testing.assert_allclose(sq, np.asarray(overall["sums"]["sq_err"])[pv["steps"]], rtol=1e-6)
     assert count.tolist() == overall["n"]
     rmse = np.sqrt(sq / count)
