@@ -21,7 +21,6 @@ import itertools
 import json
 import os
 import re
-import shutil
 import sys
 import tempfile
 import time
@@ -30,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from benchmark.errors import BenchError, one_line
+from benchmark.files import atomic_dir, atomic_write
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 GRID_KEYS = {"models", "datasets", "dataset", "seeds", "set", "set_grid", "data_dir", "protocol", "profile",
@@ -229,7 +229,6 @@ def _resolved(cell: Cell):
     from benchmark import registry
     from benchmark.protocol import with_overrides
     from benchmark.runner import sort_overrides
-
     from benchmark.training import PROFILES
 
     if cell.profile not in PROFILES:
@@ -429,20 +428,14 @@ def receive_files(files: dict, out: Path):
     for top in sorted(groups, key=lambda t: t.endswith(".json")):
         target = out / top
         if top.endswith(".json") and len(groups[top]) == 1:
-            fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{top}.", suffix=".tmp")
-            with os.fdopen(fd, "wb") as fh:
+            with atomic_write(target) as fh:
                 fh.write(groups[top][top])
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, target)
             continue
-        tmp = Path(tempfile.mkdtemp(dir=out, prefix=f".{top}."))
-        for rel, data in groups[top].items():
-            dest = tmp / Path(rel).relative_to(top)
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            dest.write_bytes(data)
-        if target.exists():
-            shutil.rmtree(target)
-        tmp.rename(target)
+        with atomic_dir(target) as tmp:
+            for rel, data in groups[top].items():
+                dest = tmp / Path(rel).relative_to(top)
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                dest.write_bytes(data)
 
 
 # -- the driver -------------------------------------------------------------------------------
