@@ -144,13 +144,11 @@ def best_vs_rest(results: list[dict], runs_dir: Path, n_boot: int = 1000, seed: 
 def rescore_file(path: Path, n_boot: int = 200) -> dict:
     """Recompute the `splits` section of a stored result from its stored predictions (same
     protocol, current scoring code) and rewrite the file atomically; training is not redone."""
-    import json
-
-    from benchmark.results import git_commit, write_json
+    from benchmark.results import git_commit, read_result, write_json
     from benchmark.scoring import summarise
 
     path = Path(path)
-    result = json.loads(path.read_text())
+    result = read_result(path)
     protocol = protocol_of(result)
     scores = rescore(stored(result, path.parent), protocol)
     result["splits"] = summarise(scores, protocol, n_boot=n_boot, seed=result["seed"])

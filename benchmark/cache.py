@@ -3,7 +3,11 @@
 The key hashes the index code version, the adapter's fingerprint (its version, options and the
 raw files' contents) and every protocol field that shapes the index (scoring-only fields excluded).
 A directory is written under a temporary name and renamed into place: an interrupted build
-leaves no half-written cache.
+leaves no half-written cache (and its temporary directory is removed by the next build).
+
+meta.json stores the size and CRC-32 of every array (benchmark.storage); both are checked on every
+load. An entry that fails the check (truncated, overwritten, missing file, unreadable meta.json)
+gives one warning and is rebuilt. Row features carry the same record in a sidecar .json.
 """
 
 from __future__ import annotations
@@ -12,12 +16,14 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 import tempfile
 from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 
+from benchmark.storage import check_files, describe, file_record, make_temp_dir, record_files, remove_stale, temp_prefix
 from benchmark.windowing import SampleIndex, TrackArrays, build_index
 
 INDEX_VERSION = "1"
@@ -34,32 +40,67 @@ def index_key(fingerprint: str, protocol) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
+class CorruptCache(Exception):
+    """A cache entry that does not match what was written; the message says what differs."""
+
+
+def warn(text: str) -> None:
+    print(f"bench: warning: {text}", file=sys.stderr)
+
+
 def _save(directory: Path, tracks: TrackArrays, index: SampleIndex, meta: dict):
+    names = []
     for prefix, obj in (("tracks", tracks), ("index", index)):
         for f in fields(obj):
-            np.save(directory / f"{prefix}.{f.name}.npy", getattr(obj, f.name))
+            name = f"{prefix}.{f.name}.npy"
+            np.save(directory / name, getattr(obj, f.name))
+            names.append(name)
+    meta = dict(meta, checksums=record_files(directory, names))
     (directory / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
 
 
 def _load(directory: Path):
+    """(tracks, index, meta) of a cache entry; CorruptCache unless every array matches its record."""
+    try:
+        meta = json.loads((directory / "meta.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CorruptCache(f"meta.json is unreadable ({getattr(exc, 'msg', None) or exc})") from None
+    if not isinstance(meta, dict):
+        raise CorruptCache("meta.json is not an object")
+    problem = check_files(directory, meta.get("checksums"))
+    if problem:
+        raise CorruptCache(describe(problem))
+    expected = {f"{prefix}.{f.name}.npy" for prefix, cls in (("tracks", TrackArrays), ("index", SampleIndex))
+                for f in fields(cls)}
+    if set(meta["checksums"]) != expected:
+        raise CorruptCache("its arrays are not the ones this version stores")
+
     def read(cls, prefix):
         return cls(**{f.name: np.load(directory / f"{prefix}.{f.name}.npy", mmap_mode="r")
                       for f in fields(cls)})
-    meta = json.loads((directory / "meta.json").read_text())
+    try:
+        tracks, index = read(TrackArrays, "tracks"), read(SampleIndex, "index")
+    except (OSError, ValueError) as exc:
+        raise CorruptCache(f"an array cannot be read ({exc})") from None
+    meta.pop("checksums")
     meta["cache_dir"] = str(directory)          # where row features of this index are cached
-    return read(TrackArrays, "tracks"), read(SampleIndex, "index"), meta
+    return tracks, index, meta
 
 
 def load_or_build(adapter, data_dir, options: dict, protocol, rebuild=False, progress=True):
     """(TrackArrays, SampleIndex, meta) from the cache, building them on a miss.
 
-    meta: {"key", "fingerprint", "recordings", "rows", "cache_dir"}.
+    meta: {"key", "fingerprint", "recordings", "rows", "cache_dir"}. A corrupt entry is rebuilt
+    after one warning.
     """
     fingerprint = adapter.fingerprint(data_dir, options)
     key = index_key(fingerprint, protocol)
     directory = cache_root() / "index" / f"{adapter.name}-{key}"
     if directory.is_dir() and not rebuild:
-        return _load(directory)
+        try:
+            return _load(directory)
+        except CorruptCache as exc:
+            warn(f"{directory}: corrupt cache entry ({exc}); rebuilding it")
     if hasattr(adapter, "index"):          # pre-windowed formats (.mat files) bring their own index
         tracks, index, recordings = adapter.index(data_dir, options, protocol, progress=progress)
     else:
@@ -68,8 +109,8 @@ def load_or_build(adapter, data_dir, options: dict, protocol, rebuild=False, pro
         recordings = data.recordings
     meta = {"key": key, "fingerprint": fingerprint, "rows": int(len(tracks.frame)),
             "recordings": {str(k): v for k, v in recordings.items()}}
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=".building-"))
+    remove_stale(directory.parent, ".building-")
+    tmp = make_temp_dir(directory.parent, ".building-")
     try:
         _save(tmp, tracks, index, meta)
         if directory.exists():
@@ -92,33 +133,56 @@ def load_or_build_row_features(cache_dir, tracks: TrackArrays, protocol, spec, r
     """(R, C) float32 per-row features of `spec` for the index cached in `cache_dir` (memory-mapped).
 
     Built once by `spec.build(tracks, protocol, progress)` and stored beside the index as
-    features/<name>-<key>.npy (written to a temporary file and renamed: never half-written).
-    A stored array of the wrong shape or dtype is rebuilt.
+    features/<name>-<key>.npy (written to a temporary file and renamed: never half-written) with
+    its size and CRC-32 in features/<name>-<key>.json. A stored array that does not match its
+    record, or of the wrong shape or dtype, is rebuilt after one warning.
     """
-    import sys
-
     from benchmark.errors import BenchError
     from benchmark.results import safe_name
 
     path = Path(cache_dir) / "features" / f"{safe_name(spec.name)}-{row_features_key(spec)}.npy"
+    record_path = path.with_suffix(".json")
     expected = (len(tracks.frame), spec.columns)
     if path.is_file() and not rebuild:
-        values = np.load(path, mmap_mode="r")
-        if values.shape == expected and values.dtype == np.float32:
-            return values
-        print(f"bench: warning: {path}: cached row features of shape {values.shape} ({values.dtype}), "
-              f"expected {expected} float32; rebuilding", file=sys.stderr)
+        problem = _row_features_problem(path, record_path, expected)
+        if problem is None:
+            return np.load(path, mmap_mode="r")
+        warn(f"{path}: {problem}; rebuilding")
     values = np.asarray(spec.build(tracks, protocol, progress))
     if values.shape != expected or values.dtype != np.float32 or not np.isfinite(values).all():
         raise BenchError(f"row features '{spec.name}' built with shape {values.shape} ({values.dtype}); "
                          f"expected {expected} finite float32")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npy")
+    remove_stale(path.parent, f".{path.stem}.")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(f".{path.stem}."), suffix=".npy")
     try:
         with os.fdopen(fd, "wb") as fh:
             np.save(fh, values)
+        record = json.dumps(file_record(tmp))
         os.replace(tmp, path)
+        tmp_record = f"{tmp}.json"
+        Path(tmp_record).write_text(record)
+        os.replace(tmp_record, record_path)
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        for leftover in (tmp, f"{tmp}.json"):
+            if os.path.exists(leftover):
+                os.unlink(leftover)
     return np.load(path, mmap_mode="r")
+
+
+def _row_features_problem(path: Path, record_path: Path, expected: tuple) -> str | None:
+    """None if the stored row features match their record, shape and dtype; else what is wrong."""
+    try:
+        record = json.loads(record_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return f"cached row features without a readable checksum record ({record_path.name})"
+    problem = check_files(path.parent, {path.name: record})
+    if problem:
+        return f"cached row features: {describe(problem)}"
+    try:
+        values = np.load(path, mmap_mode="r")
+    except (OSError, ValueError) as exc:
+        return f"cached row features cannot be read ({exc})"
+    if values.shape != expected or values.dtype != np.float32:
+        return (f"cached row features of shape {values.shape} ({values.dtype}), expected {expected} float32")
+    return None

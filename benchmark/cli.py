@@ -136,7 +136,7 @@ def cmd_plot(args):
     from benchmark import plots
     from benchmark.leaderboard import group_basename, group_results
     from benchmark.predictions import load_predictions
-    from benchmark.results import load_results
+    from benchmark.results import load_results, read_result
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -155,10 +155,7 @@ def cmd_plot(args):
         if not args.result:
             raise BenchError(f"bench plot {args.kind}: needs --result RESULT.json")
         path = Path(args.result)
-        try:
-            result = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise BenchError(f"{path}: not a readable result file ({exc})") from None
+        result = read_result(path)
         preds = path.parent / result.get("predictions", "")
         if not result.get("predictions") or not preds.is_dir():
             raise BenchError(f"{preds}: no stored predictions next to {path.name}")
@@ -341,6 +338,10 @@ def main(argv=None) -> int:
     except BrokenPipeError:                 # output piped into `head` and closed
         sys.stderr.close()
         return 0
+    except OSError as exc:                  # a folder that cannot be created or written, a full disk
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"bench: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("bench: interrupted; finished results are kept", file=sys.stderr)
         return 130

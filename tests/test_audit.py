@@ -17,7 +17,7 @@ RTOL = 1e-5  # predictions are stored as float32
 STEPS = np.arange(T)
 
 
-def hand_made(tmp_path, name="m", lateral=3.0, grow=0.1):
+def hand_made(tmp_path, name="m", lateral=3.0, grow=0.1, maneuvers=True):
     """Two samples driving straight at 10 m/s (y = 2 (s + 1) at step s, x = 0).
 
     Mode 0 = (keep, normal), probability 0.7: y too long by grow * (s + 1).
@@ -30,7 +30,7 @@ def hand_made(tmp_path, name="m", lateral=3.0, grow=0.1):
     mode1 = fut + np.array([lateral, 0.0])
     mu = np.stack([mode0, mode1], 1)
     pred = Prediction(mu, np.ones((2, 2, T, 2)), np.zeros((2, 2, T)), np.array([[0.7, 0.3]] * 2),
-                      mode_maneuvers=np.array([[0, 0], [1, 0]]))
+                      mode_maneuvers=np.array([[0, 0], [1, 0]]) if maneuvers else None)
     batch = Batch(np.zeros((2, 16, 2), np.float32), fut.astype(np.float32), np.ones((2, T), bool),
                   np.zeros((2, 39, 16, 2), np.float32), np.zeros((2, 39), bool), np.array([0, 1]),
                   np.array([0, 0]), np.array([0, 2], np.int8), np.array([[1, 1, 40], [1, 2, 40]]), np.arange(2))
@@ -78,8 +78,7 @@ def test_as_released_combination_worked_by_hand(tmp_path):
 
 
 def test_oracle_does_not_apply_to_modes_without_maneuvers(tmp_path):
-    result = hand_made(tmp_path)
-    (tmp_path / "m.preds" / "mode_maneuvers.npy").unlink()
+    result = hand_made(tmp_path, maneuvers=False)
     rows = by_switch(audit([result], tmp_path))
     assert rows["mode=oracle"] is None and rows["as released"] is None
 

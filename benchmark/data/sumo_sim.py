@@ -58,6 +58,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass
@@ -709,7 +710,7 @@ class SimUs101Adapter(DatasetAdapter):
         _, seed, noise = self.parse_options(options)
         directory = self._ensure_simulated(data_dir, options, progress)
         data = NgsimAdapter().load(directory, {}, progress=progress)
-        data.meta = json.loads((directory / "meta.json").read_text())
+        data.meta = _read_meta(directory / "meta.json")
         if noise == "ngsim":
             data.tracks = with_tracking_noise(data.tracks, seed)
         data.meta["noise"] = noise
@@ -740,6 +741,10 @@ class SimUs101Adapter(DatasetAdapter):
         else:
             directory = Path(data_dir)
         meta_path = directory / "meta.json"
+        if meta_path.is_file() and data_dir is None and _read_meta(meta_path, strict=False) is None:
+            # a simulation cached by the suite itself: simulate it again
+            print(f"bench: warning: {meta_path}: unreadable; simulating the data again", file=sys.stderr)
+            shutil.rmtree(directory)
         if meta_path.is_file():
             _check_matches(meta_path, minutes, seed, version)
             return directory
@@ -759,8 +764,24 @@ def with_tracking_noise(tracks: pd.DataFrame, seed: int) -> pd.DataFrame:
     return tracks.assign(x=x, y=y, lane=ngsim_lane(x, y).astype(np.int64))
 
 
+def _read_meta(meta_path: Path, strict: bool = True) -> dict | None:
+    """The simulation's meta.json; if unreadable, BadInput naming it (strict) or None."""
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        if not isinstance(meta, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        if not strict:
+            return None
+        if isinstance(exc, json.JSONDecodeError):
+            raise BadInput(meta_path, f"not valid JSON ({exc.msg}); not a sim-us101 meta.json",
+                           line=exc.lineno, column=exc.colno) from None
+        raise BadInput(meta_path, f"unreadable sim-us101 meta.json ({getattr(exc, 'strerror', None) or exc})") from None
+    return meta
+
+
 def _check_matches(meta_path: Path, minutes: float, seed: int, version: str) -> None:
-    meta = json.loads(meta_path.read_text())
+    meta = _read_meta(meta_path)
     found = (meta.get("minutes"), meta.get("seed"), meta.get("sumo_version"), meta.get("model_hash"))
     if found != (minutes, seed, version, model_hash()):
         raise BadInput(meta_path, f"holds minutes={found[0]} seed={found[1]} SUMO {found[2]} model {found[3]}; "

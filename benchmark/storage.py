@@ -1,0 +1,174 @@
+"""Files on disk: checksums of stored arrays, temporary names that a later run can clean up,
+free-space checks and write errors as one line.
+
+Checksums are size + CRC-32 of the whole file (zlib.crc32, streamed in 4 MiB blocks). The size is
+compared first (free); the CRC reads every byte, so a block of zeros anywhere in an array is found,
+which a hash of sampled blocks would miss. CRC-32 detects every burst error up to 32 bits and
+misses a random corruption with probability 2^-32: it guards against disks, copies and
+interrupted writes, not against someone forging a file.
+
+Temporary files and directories carry the writer's process id in their name
+(`<prefix><pid>-<random>`); `remove_stale` deletes the ones whose process is gone, so a run killed
+while writing leaves nothing that survives the next run, and a concurrent run's files are kept.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import zlib
+from pathlib import Path
+
+from benchmark.errors import BenchError
+
+BLOCK = 1 << 22
+
+
+def crc32_file(path) -> str:
+    """CRC-32 of the file's bytes, as 8 hex digits."""
+    crc = 0
+    buf = bytearray(BLOCK)
+    view = memoryview(buf)
+    with open(path, "rb", buffering=0) as fh:
+        while True:
+            n = fh.readinto(buf)
+            if not n:
+                break
+            crc = zlib.crc32(view[:n], crc)
+    return f"{crc & 0xFFFFFFFF:08x}"
+
+
+def file_record(path) -> dict:
+    """{"size": bytes, "crc32": hex} of one file."""
+    return {"size": os.path.getsize(path), "crc32": crc32_file(path)}
+
+
+def record_files(directory, names) -> dict:
+    """{name: file_record} of the named files in `directory`."""
+    return {name: file_record(Path(directory) / name) for name in sorted(names)}
+
+
+def check_files(directory, records: dict) -> tuple[str, str] | None:
+    """None when every recorded file has its size and CRC; else (file name, what is wrong) of the
+    first one that differs (missing, size or checksum). An empty record is ("", ...)."""
+    directory = Path(directory)
+    if not isinstance(records, dict) or not records:
+        return "", "no checksums stored with it"
+    for name, record in sorted(records.items()):
+        path = directory / name
+        try:
+            size = os.path.getsize(path)
+        except OSError:
+            return name, "is missing"
+        written = record.get("size") if isinstance(record, dict) else None
+        if size != written:
+            return name, f"has {size} bytes, {written} were written"
+        try:
+            crc = crc32_file(path)
+        except OSError as exc:
+            return name, f"cannot be read ({exc.strerror or exc})"
+        if crc != record.get("crc32"):
+            return name, "does not match the checksum stored when it was written"
+    return None
+
+
+def describe(problem: tuple[str, str]) -> str:
+    name, what = problem
+    return f"{name} {what}" if name else what
+
+
+# ---------------------------------------------------------------------------------------------
+# Temporary names
+
+def temp_prefix(prefix: str) -> str:
+    return f"{prefix}{os.getpid()}-"
+
+
+def make_temp_dir(parent, prefix: str) -> Path:
+    """A new directory `parent/<prefix><pid>-<random>` (parent created if needed)."""
+    parent = Path(parent)
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        return Path(tempfile.mkdtemp(dir=parent, prefix=temp_prefix(prefix)))
+    except OSError as exc:
+        raise write_error(parent, exc) from None
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:          # exists, owned by someone else
+        return True
+    return True
+
+
+def remove_stale(parent, prefix: str) -> list[Path]:
+    """Delete entries `parent/<prefix><pid>-*` whose process no longer runs; return them."""
+    parent = Path(parent)
+    removed = []
+    try:
+        entries = list(parent.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        if not entry.name.startswith(prefix):
+            continue
+        pid_text = entry.name[len(prefix):].split("-", 1)[0]
+        if not pid_text.isdigit() or _pid_alive(int(pid_text)):
+            continue
+        try:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+            removed.append(entry)
+        except OSError:
+            pass
+    return removed
+
+
+# ---------------------------------------------------------------------------------------------
+# Space and write errors
+
+def write_error(path, exc: OSError, what: str = "cannot write") -> BenchError:
+    """A one-line BenchError for an OSError raised while writing `path`."""
+    reason = exc.strerror or str(exc)
+    return BenchError(f"{path}: {what} ({reason})")
+
+
+def check_free_space(directory, need_bytes: int, what: str) -> None:
+    """BenchError unless `directory`'s file system has `need_bytes` free (plus 1 MiB of slack)."""
+    try:
+        free = shutil.disk_usage(directory).free
+    except OSError as exc:
+        raise write_error(directory, exc, "cannot check free space") from None
+    if free < need_bytes + (1 << 20):
+        raise BenchError(f"{directory}: not enough free space for {what}: {_mb(need_bytes)} needed, "
+                         f"{_mb(free)} free")
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.1f} MB" if n >= 1e5 else f"{n} bytes"
+
+
+def check_writable_dir(path, flag: str = "--out") -> None:
+    """BenchError unless `path` is (or can be created as) a directory this process can write to.
+
+    Tried by creating and deleting a file in it: permission bits do not tell for root or for a
+    read-only mount.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise BenchError(f"{flag} {path}: exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=temp_prefix(".write-test-"))
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise BenchError(f"{flag} {path}: not writable ({exc.strerror or exc})") from None
