@@ -24,6 +24,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from benchmark.errors import BenchError
+from benchmark.options import Option
 from benchmark.protocol import Protocol
 from benchmark.training import QUICK_SCHEDULE, NetOutput, TensorBatch, TorchPredictor, gaussian_head
 
@@ -225,6 +226,8 @@ class SocialLSTMPredictor(TorchPredictor):
     """
 
     option_defaults: ClassVar[dict] = {"hidden_scale": 1.0, "length_unit_m": 10.0}
+    option_specs: ClassVar[dict] = {"hidden_scale": Option(float, low=0, above=True),
+                                    "length_unit_m": Option(float, low=0, above=True)}
     tiny_options: ClassVar[dict] = dict(TorchPredictor.tiny_options, hidden_scale="0.25")
     pooling: str = "conv"
     maneuvers: bool = False

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from benchmark.contracts import Batch, Prediction, Predictor, SampleSet
+from benchmark.errors import BenchError
 
 MIN_SIGMA_M = 1e-3
 
@@ -17,6 +18,7 @@ MIN_SIGMA_M = 1e-3
 class ConstantVelocity(Predictor):
     name = "cv"
     description = "constant velocity from the last two history points, spread fitted per step"
+    option_specs: dict = {}                  # no options
 
     def __init__(self, context):
         super().__init__(context)
@@ -39,7 +41,10 @@ class ConstantVelocity(Predictor):
             cross += (r[..., 0] * r[..., 1] * batch.fut_mask).sum(0)
             count += batch.fut_mask.sum(0)
         if not count.all():
-            raise ValueError("cv: the training split has no sample reaching some future step")
+            missing = np.flatnonzero(count == 0)
+            raise BenchError(f"cv: no training sample reaches future step {missing[0] + 1} of {T} (of "
+                             f"{len(train)} training samples, none has a ground truth there); use more "
+                             "training data (--train-fraction) or a shorter fut_frames")
         # moments about zero, not about the residual mean: the Gaussian is centred on the
         # extrapolation, so any bias belongs in its spread
         self.sigma = np.maximum(np.sqrt(s2 / count[:, None]), MIN_SIGMA_M)

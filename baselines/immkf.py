@@ -74,6 +74,8 @@ from scipy.optimize import minimize
 
 from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet
 from benchmark.errors import BenchError
+from benchmark.options import Option
+from benchmark.options import parse_options as parse_named_options
 
 STATE_DIM = 6
 AXIS_SLOTS = ((0, 1, 2), (3, 4, 5))      # [p, v, a] indices of the lateral and longitudinal axes
@@ -448,34 +450,18 @@ def fit_params(hist, fut, fut_mask, dt: float, start: IMMParams = IMMParams(), m
 
 PROFILE_DEFAULTS = {"quick": {"fit_samples": 2000, "max_evals": 300},
                     "paper": {"fit_samples": 20000, "max_evals": 600}}
-OPTION_TYPES = {"fit_samples": int, "max_evals": int, "forecast_mixing": bool, "fit_objective": str}
+OPTION_SPECS = {"fit_samples": Option(int, low=1), "max_evals": Option(int, low=1),
+                "forecast_mixing": Option(bool), "fit_objective": Option(str, choices=FIT_OBJECTIVES)}
 
 
 def parse_options(options: dict, profile: str) -> dict:
-    """Model options (`--set immkf.key=value`) over the profile's defaults; BenchError if unknown."""
+    """Model options (`--set immkf.key=value`) over the profile's defaults; BenchError if unknown
+    or out of range."""
     if profile not in PROFILE_DEFAULTS:
         raise BenchError(f"immkf: unknown profile '{profile}'; valid: {', '.join(PROFILE_DEFAULTS)}")
     settings = dict(PROFILE_DEFAULTS[profile], forecast_mixing=False, fit_objective="combined")
-    for key, value in options.items():
-        if key not in OPTION_TYPES:
-            raise BenchError(f"immkf: unknown option '{key}'; valid: {', '.join(OPTION_TYPES)}")
-        settings[key] = _convert(key, value)
-    if settings["fit_objective"] not in FIT_OBJECTIVES:
-        raise BenchError(f"immkf: option fit_objective={settings['fit_objective']}: expected one of "
-                         f"{', '.join(FIT_OBJECTIVES)}")
+    settings.update(parse_named_options("immkf", OPTION_SPECS, options))
     return settings
-
-
-def _convert(key, value):
-    kind = OPTION_TYPES[key]
-    if kind is bool and isinstance(value, str):
-        if value.lower() not in ("1", "0", "true", "false", "yes", "no"):
-            raise BenchError(f"immkf: option {key}={value}: expected true or false")
-        return value.lower() in ("1", "true", "yes")
-    try:
-        return kind(value)
-    except (TypeError, ValueError):
-        raise BenchError(f"immkf: option {key}={value}: expected {kind.__name__}") from None
 
 
 class IMMKF(Predictor):
@@ -483,6 +469,7 @@ class IMMKF(Predictor):
 
     name = "immkf"
     description = "IMM Kalman filter (CV + CA), noise and switching fitted on the training split"
+    option_specs = OPTION_SPECS
 
     def __init__(self, context: FitContext):
         super().__init__(context)

@@ -15,7 +15,6 @@ import functools
 import math
 import time
 
-import networkx as nx
 import numpy as np
 
 from bat.graph import (
@@ -26,6 +25,7 @@ from bat.graph import (
     behaviour_features,
     time_derivatives,
 )
+from benchmark.errors import require
 from benchmark.protocol import Protocol, get_protocol
 from benchmark.testing import synthetic_batch
 
@@ -101,8 +101,14 @@ def networkx_features(pos: np.ndarray, present: np.ndarray, radius_m: float, dt:
     return out
 
 
+def _networkx():
+    """networkx, imported when the slow reference loop runs (it is not a core dependency)."""
+    return require("networkx", "dev", "the networkx reference of `bench perf --only graph`")
+
+
 def _frame_measures(pos, present, radius_m, closeness, eigen):
     """One frame with networkx: pos (N, 2), present (N,) -> (N, 3) neighbour count, closeness, eigenvector."""
+    nx = _networkx()
     graph = nx.Graph()
     graph.add_nodes_from((int(i), {"pos": tuple(pos[i])}) for i in np.flatnonzero(present))
     if radius_m > 0:
@@ -133,6 +139,7 @@ def _eigenvector(graph, n_nodes, eigen):
     eigen "eigh": networkx's adjacency matrix and numpy.linalg.eigh per frame with the batched tie
     rule: exact and much faster than the power iteration, so the harder baseline to beat.
     """
+    nx = _networkx()
     linked = graph.subgraph([node for node, degree in graph.degree() if degree > 0])
     values = np.zeros(n_nodes)
     if eigen == "power":

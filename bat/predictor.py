@@ -16,6 +16,7 @@ from torch import Tensor
 
 from bat.model import BATConfig, BATNetwork
 from benchmark.errors import BenchError
+from benchmark.options import Option
 from benchmark.training import (
     QUICK_SCHEDULE,
     NetOutput,
@@ -43,6 +44,7 @@ class BAT(TorchPredictor):
     name = "bat"
     description = "BAT (Liao et al. 2024), implemented from the paper: model E, all modules, polar frame"
     option_defaults = {"radius_ft": 25.0, **_SIZE_DEFAULTS}
+    option_specs = {"radius_ft": Option(float, low=0), **{name: Option(int, low=1) for name in _SIZE_DEFAULTS}}
     # which modules exist; the ablation subclasses change these
     coordinates = "polar"
     use_behaviour = True

@@ -37,7 +37,8 @@ def cmd_run(args):
     from benchmark.runner import RunConfig, run
 
     check_device(args.device)
-    models = [m for m in args.models.split(",") if m] if args.models else registry.names("model")
+    models = [m.strip() for m in args.models.split(",") if m.strip()] if args.models is not None \
+        else registry.names("model")
     cfg = RunConfig(models=models, dataset=args.dataset, data_dir=args.data_dir, protocol=args.protocol,
                     sets=parse_sets(args.set), seed=args.seed, profile=args.profile, device=args.device,
                     out=Path(args.out), rebuild_cache=args.rebuild_cache, progress=not args.no_progress,

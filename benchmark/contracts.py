@@ -210,9 +210,26 @@ class Predictor(ABC):
     description: str = ""
     # options that make the model small and fast enough for the registry-driven test
     tiny_options: dict = {}
+    # the options the model takes, {name: benchmark.options.Option} (types, ranges, choices);
+    # None = not declared: options are passed on unchecked
+    option_specs: dict | None = None
 
     def __init__(self, context: FitContext):
         self.context = context
+
+    @classmethod
+    def declared_options(cls) -> dict | None:
+        """{name: Option} of every option the model accepts (None: not declared)."""
+        return cls.option_specs
+
+    @classmethod
+    def check_options(cls, options: dict) -> dict:
+        """The typed `options`, or BenchError naming an unknown option or a bad value. The runner
+        calls it before any data is loaded."""
+        from benchmark.options import parse_options
+
+        declared = cls.declared_options()
+        return dict(options) if declared is None else parse_options(f"model '{cls.name}'", declared, options)
 
     @abstractmethod
     def fit(self, train: SampleSet, val: SampleSet) -> Predictor: ...

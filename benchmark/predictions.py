@@ -127,7 +127,7 @@ class PredictionWriter:
             shapes = {k: (self.n,) + v.shape[1:] for k, v in arrays.items()}
             need = sum(len(_npy_header(v.dtype, shapes[k])) + int(np.prod(shapes[k])) * v.dtype.itemsize
                        for k, v in arrays.items())
-            check_free_space(self.tmp, need, f"the predictions {self.target.name}")
+            check_free_space(self.target.parent, need, f"the predictions {self.target.name}")
             for k, v in arrays.items():
                 self.files[k] = _ArrayFile(self.tmp / f"{k}.npy", v.dtype, shapes[k])
             for f in self.files.values():

@@ -6,6 +6,10 @@ every result, and its name is printed in every table caption.
 
 `round2024` is the roundabout protocol (rounD has no lanes); its rules are stated in
 benchmark.windowing under "Roundabout rules".
+
+Every field's type, range or set of values is declared once, in FIELD_OPTIONS, and checked with
+the rules that tie fields together by `Protocol.validate` (called on every `--set` override and
+by the runner before any data is loaded).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from benchmark.errors import BenchError, UnknownName
+from benchmark.options import Option, parse_scalar
 from benchmark.units import FT
 
 SUBSETS = ("keep", "merge", "left", "right")  # codes 0..3 in the sample index
@@ -123,6 +128,97 @@ class Protocol:
     def replace(self, **changes) -> Protocol:
         return dataclasses.replace(self, **changes)
 
+    def validate(self) -> Protocol:
+        """This protocol, or BenchError naming the first field (or pair of fields) that is of the
+        wrong type, out of range, not one of its values, or inconsistent with another."""
+        def fail(what):
+            raise BenchError(f"protocol {self.name}: {what}")
+
+        for name, option in FIELD_OPTIONS.items():
+            value = getattr(self, name)
+            try:
+                option.parse(value)
+            except ValueError as exc:
+                fail(f"{name}={_show(value)}: {exc}")
+        if not self.name:
+            fail("name is empty")
+        if self.hist_frames < self.downsample or self.fut_frames < self.downsample:
+            fail(f"hist_frames ({self.hist_frames}) and fut_frames ({self.fut_frames}) must be >= downsample "
+                 f"({self.downsample}): a window needs two history points and one future point")
+        steps = self.horizon_steps
+        if (not isinstance(steps, tuple) or not steps
+                or not all(isinstance(v, int) and not isinstance(v, bool) for v in steps)):
+            fail(f"horizon_steps={_show(steps)}: expected one or more integers")
+        if not all(0 <= v < self.fut_len for v in steps) or list(steps) != sorted(set(steps)):
+            fail(f"horizon_steps={_show(steps)}: expected increasing steps in 0..{self.fut_len - 1} "
+                 f"(fut_frames {self.fut_frames} / downsample {self.downsample} = {self.fut_len} future steps)")
+        fractions = self.split_fractions
+        if (not isinstance(fractions, tuple) or len(fractions) != 2
+                or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in fractions)):
+            fail(f"split_fractions={_show(fractions)}: expected two numbers")
+        if self.split_rule == "vehicle-id-fraction" and not 0 <= fractions[0] <= fractions[1] <= 1:
+            fail(f"split_fractions={_show(fractions)}: expected 0 <= train <= validation <= 1 (cumulative "
+                 "fractions of the vehicle ids; the rest is test)")
+        if self.num_lat != 3:
+            fail(f"num_lat={self.num_lat}: every lateral rule gives 3 classes (keep, left, right)")
+        if self.accel_ratio and self.accel_ratio <= self.brake_ratio:
+            fail(f"accel_ratio ({self.accel_ratio}) must be 0 (no accelerate class) or above brake_ratio "
+                 f"({self.brake_ratio})")
+        if self.lon_rule == "from-file":
+            if self.num_lon not in (2, 3):
+                fail(f"num_lon={self.num_lon}: expected 2 or 3 longitudinal classes")
+        elif self.num_lon != (3 if self.accel_ratio else 2):
+            fail(f"num_lon={self.num_lon}: accel_ratio={self.accel_ratio} gives {3 if self.accel_ratio else 2} "
+                 "longitudinal classes (normal, brake" + (", accelerate)" if self.accel_ratio else ")"))
+        if self.subset_first > self.subset_last:
+            fail(f"subset_first ({self.subset_first}) must be <= subset_last ({self.subset_last})")
+        if self.neighbour_layout == "nearest-k":
+            if self.grid_cells < 2:
+                fail(f"grid_cells={self.grid_cells}: the nearest-k layout needs >= 2 cells")
+            if self.neighbour_k > self.num_neighbours:
+                fail(f"neighbour_k={self.neighbour_k}: at most the grid's {self.num_neighbours} slots")
+        for name in ("lane_collapse", "merging_lane"):
+            value = getattr(self, name)
+            if not isinstance(value, dict) or not all(
+                    isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) and v >= 1
+                    for k, v in value.items()):
+                fail(f"{name}={_show(value)}: expected location:lane pairs with lanes >= 1")
+        return self
+
+
+# The type, range or values of every scalar field (tuple and dict fields: Protocol.validate).
+_COUNT, _POSITIVE = Option(int, low=1), Option(float, low=0, above=True)
+FIELD_OPTIONS: dict[str, Option] = {
+    "name": Option(str), "description": Option(str),
+    "rate_hz": _POSITIVE, "downsample": _COUNT, "hist_frames": _COUNT, "fut_frames": _COUNT,
+    "min_past_rows": Option(int, low=0), "min_future_frames": Option(int, low=0),
+    "split_rule": Option(str, choices=("vehicle-id-fraction", "from-file")),
+    "neighbour_layout": Option(str, choices=("lane-grid", "nearest-k")),
+    "grid_lanes": _COUNT, "grid_cells": _COUNT, "grid_cell_m": _POSITIVE, "grid_range_m": _POSITIVE,
+    "neighbour_radius_m": _POSITIVE, "neighbour_k": _COUNT, "neighbour_band_m": _POSITIVE,
+    "frame": Option(str, choices=("road", "ego-heading")),
+    "heading_frames": _COUNT, "heading_min_travel_m": _POSITIVE,
+    "lat_rule": Option(str, choices=("lane-window", "heading-change", "from-file")),
+    "lat_window": _COUNT, "lat_turn_deg": Option(float, low=0, high=180, above=True),
+    "lon_rule": Option(str, choices=("speed-ratio", "path-speed-ratio", "from-file")),
+    "lon_past": _COUNT, "lon_future": _COUNT,
+    "brake_ratio": _POSITIVE, "accel_ratio": Option(float, low=0),
+    "num_lat": _COUNT, "num_lon": _COUNT,
+    "subset_rule": Option(str, choices=("hasan-last-future-lane", "lateral-label")),
+    "subset_first": _COUNT, "subset_last": _COUNT,
+    "error_frame": Option(str, choices=("cartesian", "polar")),
+    "horizon": Option(str, choices=("point", "window")),
+    "mode": Option(str, choices=("predicted", "oracle", "best-of-k")),
+}
+
+
+def _show(value) -> str:
+    if isinstance(value, tuple | list):
+        return ",".join(str(v) for v in value)
+    if isinstance(value, dict):
+        return ",".join(f"{k}:{v}" for k, v in value.items())
+    return str(value)
+
 
 PRESETS: dict[str, Protocol] = {
     "deo2018": Protocol(),
@@ -172,29 +268,34 @@ def get_protocol(name: str) -> Protocol:
     return PRESETS[name]
 
 
-def parse_value(text: str, current: Any) -> Any:
-    """Parse `text` to the type of `current` (a protocol field's present value)."""
-    if isinstance(current, bool):
-        if text.lower() in ("1", "true", "yes"):
-            return True
-        if text.lower() in ("0", "false", "no"):
-            return False
-        raise ValueError("expected true or false")
-    if isinstance(current, int):
-        return int(text)
-    if isinstance(current, float):
-        return float(text)
+def parse_value(text: str, current: Any, name: str | None = None) -> Any:
+    """Parse `text` as the protocol field `name` declares (FIELD_OPTIONS), else to the type of
+    `current` (its present value); ValueError saying what was expected."""
+    if name in FIELD_OPTIONS:
+        return FIELD_OPTIONS[name].parse(text)
     if isinstance(current, tuple):
         kind = type(current[0]) if current else float
-        return tuple(kind(v) for v in text.split(",") if v != "")
+        try:
+            return tuple(parse_scalar(v, kind) for v in text.split(",") if v.strip() != "")
+        except ValueError as exc:
+            raise ValueError(f"{exc} in each comma-separated item") from None
     if isinstance(current, dict):
-        pairs = [p.split(":") for p in text.split(",") if p]
-        return {k: int(v) for k, v in pairs}
-    return text
+        out = {}
+        for pair in (p for p in text.split(",") if p.strip()):
+            key, sep, lane = pair.partition(":")
+            if not sep or not key.strip():
+                raise ValueError("expected location:lane pairs, e.g. us-101:6")
+            try:
+                out[key.strip()] = parse_scalar(lane, int)
+            except ValueError:
+                raise ValueError(f"lane '{lane}' of {key.strip()}: expected an integer") from None
+        return out
+    return parse_scalar(text, type(current) if isinstance(current, bool | int | float) else str)
 
 
 def with_overrides(protocol: Protocol, overrides: dict[str, str]) -> Protocol:
-    """Apply `--set key=value` overrides that name protocol fields; others are ignored here."""
+    """Apply `--set key=value` overrides that name protocol fields (others are ignored here) and
+    validate the result: BenchError naming the override or the field that is wrong."""
     fields = {f.name: f for f in dataclasses.fields(protocol)}
     changes, given = {}, {}
     for key, text in overrides.items():
@@ -202,10 +303,10 @@ def with_overrides(protocol: Protocol, overrides: dict[str, str]) -> Protocol:
         if name not in fields:
             continue
         try:
-            changes[name] = parse_value(text, getattr(protocol, name))
+            changes[name] = parse_value(text, getattr(protocol, name), name)
         except ValueError as exc:
             raise BenchError(f"--set {key}={text}: {exc}") from None
         given[name] = text
     if changes and "name" not in changes:
         changes["name"] = protocol.name + "+" + ",".join(f"{k}={given[k]}" for k in changes)
-    return dataclasses.replace(protocol, **changes)
+    return dataclasses.replace(protocol, **changes).validate()

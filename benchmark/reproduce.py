@@ -15,7 +15,7 @@ from pathlib import Path
 from benchmark.audit import best_vs_rest, captioned_table, render_comparisons
 from benchmark.errors import UnknownName
 from benchmark.leaderboard import group_basename, group_results, read_reported, write_leaderboards
-from benchmark.runner import RunConfig, run
+from benchmark.runner import RunConfig, run, validate
 
 BASELINES = ["cv", "immkf", "slstm", "cslstm", "cslstm-m", "bat"]
 ABLATIONS = ["bat-cartesian", "bat-nobehavior", "bat-nointeraction", "bat-nopriority", "bat"]
@@ -50,8 +50,11 @@ def reported_ablations(dataset_label: str, fmt: str) -> str:
 
 
 def reproduce(suite: str, base: RunConfig, tables_dir: Path, n_boot: int = 1000) -> list[Path]:
+    configs = suite_configs(suite, base)
+    for cfg in configs:                  # every setting of every run checked before the first trains
+        validate(cfg)
     results = []
-    for cfg in suite_configs(suite, base):
+    for cfg in configs:
         results += run(cfg)
     tables_dir = Path(tables_dir)
     written = write_leaderboards(results, tables_dir)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ from benchmark.predictions import PredictionWriter, preds_dir
 from benchmark.protocol import canonical_field, with_overrides
 from benchmark.results import config_key, provenance, result_path, variant_label, write_json
 from benchmark.scoring import SampleScores, score_batch, summarise
+from benchmark.storage import check_writable_dir
 from benchmark.windowing import split_sets
 
 EVAL_BATCH = 2048
@@ -105,14 +107,39 @@ def check_usable(tracks, index, meta, protocol, adapter):
         print(f"bench: warning: {source}: {what}; it adds no sample", file=sys.stderr)
 
 
-def prepare(cfg: RunConfig):
-    """(protocol, adapter, dataset options, per-model options, splits, cache meta)."""
+def validate(cfg: RunConfig):
+    """(protocol, adapter, dataset options, per-model options) once every setting of `cfg` is
+    checked; BenchError (one line) for the first bad one. Nothing is loaded or trained before."""
+    if not cfg.models or not all(isinstance(m, str) and m.strip() for m in cfg.models):
+        raise BenchError(f"--models {','.join(cfg.models)!r}: expected one or more comma-separated model names")
+    if len(set(cfg.models)) != len(cfg.models):
+        raise BenchError(f"--models {','.join(cfg.models)}: a model is named twice")
+    classes = {name: registry.model(name) for name in cfg.models}
+    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or not 0 <= cfg.seed < 2 ** 32:
+        raise BenchError(f"--seed {cfg.seed}: expected an integer in 0..{2 ** 32 - 1}")
+    fraction = cfg.train_fraction
+    if not isinstance(fraction, int | float) or not math.isfinite(fraction) or not 0 < fraction <= 1:
+        raise BenchError(f"--train-fraction {fraction}: expected a number in (0, 1]")
+    if isinstance(cfg.n_boot, bool) or not isinstance(cfg.n_boot, int) or cfg.n_boot < 0:
+        raise BenchError(f"--bootstrap {cfg.n_boot}: expected an integer >= 0")
     adapter = registry.dataset(cfg.dataset)
     if not adapter.available:
         raise BenchError(f"dataset '{cfg.dataset}' is not available: {adapter.unavailable_reason}")
-    base = registry.protocol(cfg.protocol)
+    base = registry.protocol(cfg.protocol).validate()
     proto_sets, data_options, model_options = sort_overrides(cfg.sets, cfg.models, adapter, base)
     protocol = with_overrides(base, proto_sets)
+    adapter.check_protocol(protocol)
+    if hasattr(adapter, "parse_options"):
+        adapter.parse_options(data_options)
+    for name, cls in classes.items():
+        cls.check_options(model_options[name])
+    check_writable_dir(cfg.out)
+    return protocol, adapter, data_options, model_options
+
+
+def prepare(cfg: RunConfig):
+    """(protocol, adapter, dataset options, per-model options, splits, cache meta)."""
+    protocol, adapter, data_options, model_options = validate(cfg)
     tracks, index, meta = load_or_build(adapter, cfg.data_dir, data_options, protocol,
                                         rebuild=cfg.rebuild_cache, progress=cfg.progress)
     check_usable(tracks, index, meta, protocol, adapter)
@@ -120,6 +147,11 @@ def prepare(cfg: RunConfig):
     for name, split in splits.items():
         if len(split) == 0:
             raise BenchError(f"dataset '{cfg.dataset}': the {name} split has no samples under {protocol.name}")
+    kept = int(round(cfg.train_fraction * len(splits["train"])))
+    if kept < 1:
+        raise BenchError(f"--train-fraction {cfg.train_fraction:g} keeps {kept} of the {len(splits['train'])} "
+                         f"training samples; the smallest usable fraction here is "
+                         f"{0.5 / len(splits['train']):.2g}")
     return protocol, adapter, data_options, model_options, splits, meta
 
 

@@ -142,12 +142,12 @@ def write_error(path, exc: OSError, what: str = "cannot write") -> BenchError:
 
 
 def check_free_space(directory, need_bytes: int, what: str) -> None:
-    """BenchError unless `directory`'s file system has `need_bytes` free (plus 1 MiB of slack)."""
+    """BenchError unless `directory`'s file system has `need_bytes` free (plus 64 KiB of slack)."""
     try:
         free = shutil.disk_usage(directory).free
     except OSError as exc:
         raise write_error(directory, exc, "cannot check free space") from None
-    if free < need_bytes + (1 << 20):
+    if free < need_bytes + (1 << 16):
         raise BenchError(f"{directory}: not enough free space for {what}: {_mb(need_bytes)} needed, "
                          f"{_mb(free)} free")
 

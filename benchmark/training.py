@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 
 from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet, random_fraction
 from benchmark.errors import BenchError
+from benchmark.options import Option, option_for_default
 
 PHASES = ("mse", "nll")
 SCHEDULERS = (None, "cosine-warm-restarts")
@@ -55,6 +56,19 @@ TRAINER_DEFAULTS: dict = {
     "max_val_batches": None,
 }
 _INT_OR_NONE = ("max_train_batches", "max_val_batches")
+# Their types and ranges (benchmark.options); a key without an entry takes its default's type.
+TRAINER_OPTIONS: dict = {
+    "lr": Option(float, low=0, above=True),
+    "batch_size": Option(int, low=1),
+    "pretrain_epochs": Option(int, low=0),
+    "epochs": Option(int, low=1),
+    "grad_clip": Option(float, low=0, above=True, none=True),
+    "scheduler": Option(str, choices=tuple(s for s in SCHEDULERS if s), none=True),
+    "scheduler_t0": Option(int, low=1),
+    "scheduler_t_mult": Option(int, low=1),
+    "max_train_batches": Option(int, low=1, none=True),
+    "max_val_batches": Option(int, low=1, none=True),
+}
 # The 'quick' profile, shared by every neural model so that they get the same training budget:
 # 2 epochs of MSE warm-up then 2 of the model's own loss, 80 batches of 128 per epoch (320 steps,
 # 41k samples), 20 validation batches. A smoke-test budget that fits the default run into 10
@@ -265,19 +279,26 @@ class TorchPredictor(Predictor):
 
     # -- options and settings -----------------------------------------------------------------
 
+    @classmethod
+    def declared_options(cls) -> dict | None:
+        """The trainer's options (TRAINER_OPTIONS) and the model's own: `option_specs` where
+        declared, else typed by their `option_defaults`. None when the model declares neither."""
+        if cls.option_defaults is None and cls.option_specs is None:
+            return None
+        own = {key: option_for_default(value) for key, value in (cls.option_defaults or {}).items()}
+        own.update(cls.option_specs or {})
+        trainer = {key: TRAINER_OPTIONS.get(key) or option_for_default(value)
+                   for key, value in TRAINER_DEFAULTS.items()}
+        return {**trainer, **own}
+
     def _check_options(self) -> None:
-        if self.option_defaults is None:
-            return
-        unknown = set(self.context.options) - set(TRAINER_DEFAULTS) - set(self.option_defaults)
-        if unknown:
-            valid = sorted(set(TRAINER_DEFAULTS) | set(self.option_defaults))
-            raise BenchError(f"model '{self.name}': unknown option(s) {', '.join(sorted(unknown))}; "
-                             f"valid options: {', '.join(valid)}")
+        self.check_options(self.context.options)
 
     def option(self, key: str):
-        """The model option `key` from context.options, parsed to its default's type."""
+        """The model option `key` from context.options, parsed as declared."""
         default = (self.option_defaults or {})[key]
-        return _parse_option(key, self.context.options.get(key, default), default)
+        spec = (self.declared_options() or {}).get(key)
+        return _parse_option(key, self.context.options.get(key, default), default, spec)
 
     def settings(self) -> dict:
         """TRAINER_DEFAULTS, then the profile's hyperparameters(), then context.options."""
@@ -500,27 +521,14 @@ def _make_scheduler(optimizer, hp: dict):
         optimizer, T_0=hp["scheduler_t0"], T_mult=hp["scheduler_t_mult"])
 
 
-def _parse_option(key: str, value, default):
-    """`value` (maybe CLI text) as the type of `default`; 'none' gives None for optional keys."""
-    if not isinstance(value, str):
-        return value
-    text = value.strip()
+def _parse_option(key: str, value, default, spec: Option | None = None):
+    """`value` (maybe CLI text) as `spec` declares (else TRAINER_OPTIONS[key], else as the type of
+    `default`); 'none' gives None for optional keys. One parser for all: benchmark.options."""
+    spec = spec or TRAINER_OPTIONS.get(key) or option_for_default(default)
     try:
-        if text.lower() == "none" and (default is None or key in _INT_OR_NONE or key == "scheduler"):
-            return None
-        if key in _INT_OR_NONE:
-            return int(text)
-        if isinstance(default, bool):
-            if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
-                raise ValueError("expected true or false")
-            return text.lower() in ("true", "1", "yes")
-        if isinstance(default, int):
-            return int(text)
-        if isinstance(default, float):
-            return float(text)
+        return spec.parse(value)
     except ValueError as exc:
         raise BenchError(f"option {key}={value!r}: {exc}") from None
-    return text
 
 
 def _check_settings(hp: dict) -> None:

@@ -277,11 +277,11 @@ def test_zero_radius_gives_the_behaviour_module_only_zero_features():
 
 
 def test_bad_options_are_rejected():
-    with pytest.raises(BenchError, match="radius_ft must be >= 0"):
+    with pytest.raises(BenchError, match="radius_ft=-1: expected a number >= 0"):
         make_model(BAT, radius_ft="-1")
     with pytest.raises(BenchError, match="unknown option"):
         BAT(FitContext(Protocol(), options={"radius": 25}))
-    with pytest.raises(BenchError, match="layer sizes must be >= 1"):
+    with pytest.raises(BenchError, match="fusion_size=0: expected an integer >= 1"):
         make_model(BAT, fusion_size=0)
 
 

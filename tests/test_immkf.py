@@ -315,7 +315,7 @@ def test_bad_input_and_misuse_raise_bench_errors(fitted):
         fitted.predict(short)
     with pytest.raises(BenchError, match="unknown option"):
         model(bogus=1)
-    with pytest.raises(BenchError, match="expected int"):
+    with pytest.raises(BenchError, match="expected an integer"):
         model(fit_samples="many")
     with pytest.raises(BenchError, match="fit_objective"):
         model(fit_objective="rmse")

@@ -50,6 +50,10 @@ class DatasetAdapter(ABC):
     def load(self, data_dir: Path, options: dict, progress: bool = True) -> TrackData:
         """Read every file into one validated TrackData."""
 
+    def check_protocol(self, protocol) -> None:
+        """BenchError if this dataset cannot be windowed under `protocol` (checked before loading)."""
+        return None
+
     def fingerprint(self, data_dir: Path, options: dict) -> str:
         """Hash of the adapter version, options and the raw files' names, sizes and contents."""
         h = hashlib.sha256(f"{self.name}:{self.version}:{sorted(options.items())}".encode())

@@ -380,14 +380,19 @@ def fill_track_lanes(lane: np.ndarray, start: np.ndarray, end: np.ndarray, known
     return np.where(source >= 0, lane[np.maximum(source, 0)], 0)
 
 
-def check_protocol(protocol: Protocol, rows: _Rows, egos: np.ndarray):
-    """BenchError unless the protocol takes splits and labels from the file and fits its windows."""
+def check_from_file(protocol: Protocol):
+    """BenchError unless the protocol takes splits and labels from the file."""
     not_from_file = [f"{name}={getattr(protocol, name)}" for name in FROM_FILE_RULES
                      if getattr(protocol, name) != "from-file"]
     if not_from_file:
         raise BenchError("ngsim-mat files bring their own splits and maneuver labels, but protocol "
                          f"'{protocol.name}' derives them ({', '.join(not_from_file)}); run with "
                          "--protocol from-file")
+
+
+def check_protocol(protocol: Protocol, rows: _Rows, egos: np.ndarray):
+    """BenchError unless the protocol takes splits and labels from the file and fits its windows."""
+    check_from_file(protocol)
     past = egos - rows.start[egos]
     if past.size and past.min() < protocol.hist_frames:
         raise BenchError(f"protocol '{protocol.name}' needs {protocol.hist_frames} rows of history; "
@@ -468,6 +473,9 @@ class NgsimMatAdapter(DatasetAdapter):
                    "splits and labels as given")
     version = "1"
     option_names = ("location",)
+
+    def check_protocol(self, protocol) -> None:
+        check_from_file(protocol)
 
     def files(self, data_dir, options):
         root = require_dir(data_dir)

@@ -40,7 +40,7 @@ from benchmark.data.highd import (
 )
 from benchmark.data.schema import RowOrigin, check_ranges, empty_tracks, sort_tracks, validate_tracks
 from benchmark.data.textfile import read_csv_strict
-from benchmark.errors import BadInput
+from benchmark.errors import BadInput, BenchError
 
 TRACK_COLUMNS = ("recordingId", "trackId", "frame", "trackLifetime", "xCenter", "yCenter", "heading",
                  "width", "length", "xVelocity", "yVelocity", "xAcceleration", "yAcceleration",
@@ -122,11 +122,23 @@ def motor_vehicle_rows(raw: dict, tracks_path: Path, meta_path: Path) -> tuple[p
     return check_contiguous(rows, tracks_path, "id"), {str(k): int(v) for k, v in dropped.items()}
 
 
+# Protocol rules that need lane ids: (field, value).
+LANE_RULES = (("neighbour_layout", "lane-grid"), ("lat_rule", "lane-window"), ("subset_rule", "hasan-last-future-lane"))
+
+
 class RoundAdapter(DatasetAdapter):
     name = "round"
     description = "rounD roundabout drone data (NN_tracks.csv + metadata), motor vehicles, 10 Hz, no lanes"
     version = "1"
     option_names = ("recordings",)
+
+    def check_protocol(self, protocol) -> None:
+        """A roundabout has no lanes: every lane-based rule is refused before loading."""
+        lane_based = [f"{name}={getattr(protocol, name)}" for name, value in LANE_RULES
+                      if getattr(protocol, name) == value]
+        if lane_based:
+            raise BenchError(f"dataset '{self.name}' has no lanes, but protocol '{protocol.name}' uses lane-based "
+                             f"rules ({', '.join(lane_based)}); use --protocol round2024")
 
     def files(self, data_dir, options):
         return [p for group in recording_files(data_dir, options, "rounD") for p in group[1:]]

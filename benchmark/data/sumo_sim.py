@@ -724,6 +724,8 @@ class SimUs101Adapter(DatasetAdapter):
             seed = int(options.get("seed", 0))
         except (TypeError, ValueError):
             raise BenchError(f"sim-us101: --set minutes=<number> seed=<integer>, got {options}") from None
+        if seed < 0:
+            raise BenchError(f"sim-us101: --set seed={seed}: expected an integer >= 0")
         noise = str(options.get("noise", DEFAULT_NOISE))
         if noise not in NOISE_OPTIONS:
             raise BenchError(f"sim-us101: --set noise={noise}: expected one of {', '.join(NOISE_OPTIONS)}")

@@ -1,0 +1,244 @@
+"""Every setting is validated before any work (issue 13, item 3), full disks and read-only
+folders are one line and leave nothing behind (item 5)."""
+
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from baselines.cv import ConstantVelocity
+from benchmark import runner
+from benchmark.cli import main
+from benchmark.contracts import ArraySampleSet, FitContext
+from benchmark.errors import BenchError
+from benchmark.options import Option, parse_options
+from benchmark.protocol import PRESETS, Protocol, with_overrides
+from benchmark.testing import synthetic_batch
+
+
+def one_error_line(err):
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("bench: error: "), err
+    return lines[0]
+
+
+@pytest.fixture
+def no_loading(monkeypatch):
+    """Fail the test if the run gets as far as loading data or fitting a model."""
+    def refuse(*args, **kwargs):
+        raise AssertionError("data was loaded before the settings were checked")
+
+    monkeypatch.setattr(runner, "load_or_build", refuse)
+    monkeypatch.setattr(ConstantVelocity, "fit", lambda *a, **k: refuse())
+
+
+BAD_SETTINGS = [
+    (["--set", "horizon=banana"], "--set horizon=banana: expected one of point, window"),
+    (["--set", "mode=banana"], "--set mode=banana: expected one of predicted, oracle, best-of-k"),
+    (["--set", "error_frame=banana"], "--set error_frame=banana: expected one of cartesian, polar"),
+    (["--set", "split_rule=banana"], "--set split_rule=banana: expected one of"),
+    (["--set", "hist_frames=0"], "--set hist_frames=0: expected an integer >= 1"),
+    (["--set", "hist_frames=1"], "must be >= downsample"),
+    (["--set", "downsample=0"], "--set downsample=0: expected an integer >= 1"),
+    (["--set", "horizon_steps=99"], "horizon_steps=99: expected increasing steps in 0..24"),
+    (["--set", "horizon_steps=-1"], "horizon_steps=-1: expected increasing steps in 0..24"),
+    (["--set", "horizon_steps=9,4"], "horizon_steps=9,4: expected increasing steps"),
+    (["--set", "horizon_steps=a"], "--set horizon_steps=a: expected an integer"),
+    (["--set", "num_lat=1"], "num_lat=1: every lateral rule gives 3 classes"),
+    (["--set", "num_lon=3"], "num_lon=3: accel_ratio=0.0 gives 2 longitudinal classes"),
+    (["--set", "brake_ratio=nan"], "--set brake_ratio=nan: expected a finite number"),
+    (["--set", "brake_ratio=-1"], "--set brake_ratio=-1: expected a number > 0"),
+    (["--set", "split_fractions=0.8,0.7"], "expected 0 <= train <= validation <= 1"),
+    (["--set", "split_fractions=0.7,1.5"], "expected 0 <= train <= validation <= 1"),
+    (["--set", "lane_collapse=us-101:x"], "lane 'x' of us-101: expected an integer"),
+    (["--set", "grid_cell_m=inf"], "--set grid_cell_m=inf: expected a finite number"),
+    (["--set", "lat_turn_deg=200"], "--set lat_turn_deg=200: expected a number > 0 and <= 180"),
+    (["--models", "immkf", "--set", "immkf.max_evals=-5"],
+     "model 'immkf': option max_evals=-5: expected an integer >= 1"),
+    (["--models", "immkf", "--set", "immkf.fit_objective=rmse"], "fit_objective=rmse: expected one of"),
+    (["--set", "cv.foo=1"], "model 'cv': unknown option 'foo'; valid options: none"),
+    (["--models", "cslstm", "--set", "cslstm.epochs=0"], "option epochs=0: expected an integer >= 1"),
+    (["--models", "cslstm", "--set", "cslstm.scheduler=step"], "option scheduler=step: expected one of"),
+    (["--models", "cslstm", "--set", "cslstm.hidden_scale=0"], "option hidden_scale=0: expected a number > 0"),
+    (["--models", "cslstm", "--set", "cslstm.lr=fast"], "option lr=fast: expected a number"),
+    (["--models", "bat", "--set", "bat.radius_ft=-1"], "option radius_ft=-1: expected a number >= 0"),
+    (["--models", "bat", "--set", "bat.fusion_size=0"], "option fusion_size=0: expected an integer >= 1"),
+    (["--seed", "-1"], "--seed -1: expected an integer in 0..4294967295"),
+    (["--seed", str(2 ** 40)], "expected an integer in 0.."),
+    (["--models", ","], "--models '': expected one or more comma-separated model names"),
+    (["--models", "cv,cv"], "a model is named twice"),
+    (["--train-fraction", "0"], "--train-fraction 0.0: expected a number in (0, 1]"),
+    (["--train-fraction", "-0.5"], "--train-fraction -0.5: expected a number in (0, 1]"),
+    (["--train-fraction", "nan"], "--train-fraction nan: expected a number in (0, 1]"),
+    (["--train-fraction", "1.5"], "--train-fraction 1.5: expected a number in (0, 1]"),
+    (["--bootstrap", "-1"], "--bootstrap -1: expected an integer >= 0"),
+    (["--dataset", "round"], "dataset 'round' has no lanes, but protocol 'deo2018' uses lane-based rules"),
+    (["--dataset", "ngsim-mat"], "ngsim-mat files bring their own splits"),
+    (["--dataset", "sim-us101", "--set", "seed=-1"], "sim-us101: --set seed=-1: expected an integer >= 0"),
+    (["--dataset", "sim-us101", "--set", "noise=loud"], "sim-us101: --set noise=loud: expected one of"),
+]
+
+
+@pytest.mark.parametrize("extra, message", BAD_SETTINGS, ids=[" ".join(e) for e, _ in BAD_SETTINGS])
+def test_bad_setting_is_one_line_before_any_data_is_loaded(ngsim_dir, tmp_path, capsys, no_loading,
+                                                           extra, message):
+    args = ["run", "--models", "cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir),
+            "--out", str(tmp_path / "runs"), "--no-progress"]
+    # later flags win in argparse: the case's own --models / --dataset replace the defaults above
+    assert main(args + extra) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert message in line
+    assert not list((tmp_path / "runs").glob("*.json"))
+
+
+def test_out_that_is_a_file(ngsim_dir, tmp_path, capsys, no_loading):
+    target = tmp_path / "results.txt"
+    target.write_text("x")
+    assert main(["run", "--models", "cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir),
+                 "--out", str(target), "--no-progress"]) == 2
+    assert f"--out {target}: exists and is not a directory" in one_error_line(capsys.readouterr().err)
+
+
+@pytest.fixture
+def read_only_dir(tmp_path):
+    """A folder nobody may write to: a read-only tmpfs mount (root ignores permission bits), or a
+    folder with mode 0555 for an ordinary user."""
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    if os.geteuid() != 0:
+        folder.chmod(0o555)
+        yield folder
+        folder.chmod(0o755)
+        return
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(folder)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a read-only tmpfs: {done.stderr.decode().strip()}")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", str(folder)], check=False)
+
+
+def test_read_only_out_is_one_line_before_loading(ngsim_dir, read_only_dir, capsys, no_loading):
+    assert main(["run", "--models", "cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir),
+                 "--out", str(read_only_dir / "runs"), "--no-progress"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert f"--out {read_only_dir / 'runs'}: not writable" in line
+
+
+def test_too_small_train_fraction_is_refused_before_training(ngsim_dir, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(ConstantVelocity, "fit", lambda *a, **k: pytest.fail("trained"))
+    assert main(["run", "--models", "cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir),
+                 "--out", str(tmp_path / "runs"), "--no-progress", "--train-fraction", "1e-6"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert "--train-fraction 1e-06 keeps 0 of the" in line and "smallest usable fraction" in line
+
+
+def test_cv_without_a_training_sample_reaching_a_step_is_one_line():
+    protocol = Protocol()
+    batch = synthetic_batch(8, protocol)
+    batch.fut_mask[:, -3:] = False
+    model = ConstantVelocity(FitContext(protocol, progress=False))
+    with pytest.raises(BenchError, match="no training sample reaches future step 23 of 25"):
+        model.fit(ArraySampleSet(batch), ArraySampleSet(batch))
+
+
+# --- the parser itself ------------------------------------------------------------------------
+
+def test_presets_are_valid_and_valid_overrides_pass():
+    for protocol in PRESETS.values():
+        assert protocol.validate() is protocol
+    changed = with_overrides(PRESETS["deo2018"], {"horizon_steps": "4,9", "mode": "oracle", "brake_ratio": "0.7"})
+    assert changed.horizon_steps == (4, 9) and changed.mode == "oracle" and changed.brake_ratio == 0.7
+
+
+def test_one_option_parser_types_ranges_and_none():
+    declared = {"n": Option(int, low=1), "x": Option(float, low=0, above=True, high=2), "b": Option(bool),
+                "s": Option(str, choices=("a", "b"), none=True)}
+    assert parse_options("m", declared, {"n": "3", "x": "2", "b": "yes", "s": "none"}) == \
+        {"n": 3, "x": 2.0, "b": True, "s": None}
+    for given, message in [({"n": "0"}, "n=0: expected an integer >= 1"), ({"n": "1.5"}, "expected an integer"),
+                           ({"x": "0"}, "expected a number > 0 and <= 2"), ({"x": "2.5"}, "<= 2"),
+                           ({"b": "maybe"}, "expected true or false"), ({"s": "c"}, "expected one of a, b"),
+                           ({"q": "1"}, "unknown option 'q'; valid options: b, n, s, x"),
+                           ({"n": True}, "expected an integer")]:
+        with pytest.raises(BenchError, match=message.replace("(", r"\(")):
+            parse_options("m", declared, given)
+
+
+# --- full disk (item 5) ---------------------------------------------------------------------------
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MiB tmpfs, or skip where it cannot be mounted."""
+    folder = tmp_path / "small"
+    folder.mkdir()
+    if shutil.which("mount") is None:
+        pytest.skip("no mount command")
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(folder)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs: {done.stderr.decode().strip()}")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", str(folder)], check=False)
+
+
+def test_full_disk_is_one_line_and_leaves_nothing(ngsim_dir, small_disk, tmp_path, capsys):
+    filler = small_disk / "filler"
+    free = shutil.disk_usage(small_disk).free
+    filler.write_bytes(b"\0" * max(0, free - 64 * 1024))       # 64 KiB left: less than the predictions
+    out = small_disk / "runs"
+    args = ["run", "--models", "cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--out", str(out),
+            "--no-progress", "--bootstrap", "5"]
+    assert main(args) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert "not enough free space for the predictions" in line and str(out) in line
+    assert sorted(p.name for p in out.iterdir()) == []              # no result, no hidden partial folder
+    filler.unlink()
+    assert main(args) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["ngsim__cv__deo2018__quick__seed0.json", "ngsim__cv__deo2018__quick__seed0.preds"]
+
+
+def test_write_error_midway_is_one_line_and_removes_the_partial_folder(ngsim_dir, tmp_path, capsys, monkeypatch):
+    from benchmark import predictions
+
+    def failing_append(self, values):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(predictions._ArrayFile, "append", failing_append)
+    out = tmp_path / "runs"
+    assert main(["run", "--models", "cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--out", str(out),
+                 "--no-progress", "--bootstrap", "5"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert "cannot write the predictions (No space left on device)" in line
+    assert list(out.iterdir()) == []
+
+
+def test_stale_partial_predictions_of_a_killed_run_are_removed(ngsim_dir, tmp_path):
+    out = tmp_path / "runs"
+    out.mkdir()
+    stale = out / ".ngsim__cv__deo2018__quick__seed0.preds.999999999-x1"     # no such process
+    stale.mkdir()
+    (stale / "mu.npy").write_bytes(b"\0" * 4096)
+    alive = out / f".ngsim__cv__deo2018__quick__seed0.preds.{os.getppid()}-x2"  # a running process
+    alive.mkdir()
+    assert main(["run", "--models", "cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--out", str(out),
+                 "--no-progress", "--bootstrap", "5"]) == 0
+    assert not stale.exists() and alive.exists()
+    assert np.load(out / "ngsim__cv__deo2018__quick__seed0.preds" / "mu.npy").shape[0] > 0
+
+
+def test_bat_perf_imports_without_networkx(monkeypatch):
+    import importlib
+    import sys
+
+    monkeypatch.setitem(sys.modules, "networkx", None)        # import networkx -> ImportError
+    monkeypatch.delitem(sys.modules, "bat.perf", raising=False)
+    module = importlib.import_module("bat.perf")
+    with pytest.raises(BenchError, match=r"pip install 'bat-bench\[dev\]'"):
+        module._networkx()
+    monkeypatch.delitem(sys.modules, "bat.perf")
