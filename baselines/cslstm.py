@@ -238,17 +238,19 @@ class SocialLSTMPredictor(TorchPredictor):
                                     float(self.option("length_unit_m")))
 
     def hyperparameters(self) -> dict:
-        return dict(PAPER_SCHEDULE if self.context.profile == "paper" else QUICK_SCHEDULE)
+        return dict(PAPER_SCHEDULE if self.context.profile in ("paper", "converge") else QUICK_SCHEDULE)
 
 
 class CSLSTM(SocialLSTMPredictor):
     name = "cslstm"
+    in_default_run = True
     description = "CS-LSTM: convolutional social pooling LSTM encoder-decoder, unimodal (Deo & Trivedi 2018)"
     pooling, maneuvers = "conv", False
 
 
 class CSLSTMManeuver(SocialLSTMPredictor):
     name = "cslstm-m"
+    in_default_run = True
     description = ("CS-LSTM(M): convolutional social pooling with maneuver-conditioned decoder, "
                    "one mode per lateral x longitudinal maneuver (Deo & Trivedi 2018)")
     pooling, maneuvers = "conv", True

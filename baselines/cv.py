@@ -17,6 +17,7 @@ MIN_SIGMA_M = 1e-3
 
 class ConstantVelocity(Predictor):
     name = "cv"
+    in_default_run = True
     description = "constant velocity from the last two history points, spread fitted per step"
     option_specs: dict = {}                  # no options
 
@@ -53,6 +54,8 @@ class ConstantVelocity(Predictor):
         return self
 
     def predict(self, batch: Batch) -> Prediction:
+        if self.sigma is None:
+            raise BenchError("cv: predict called before fit or load")
         n = len(batch)
         mu = self.extrapolate(batch.hist.astype(np.float64))[:, None]
         sigma = np.broadcast_to(self.sigma, (n, 1) + self.sigma.shape).copy()
@@ -60,6 +63,8 @@ class ConstantVelocity(Predictor):
         return Prediction(mu, sigma, rho, np.ones((n, 1)))
 
     def get_state(self) -> dict:
+        if self.sigma is None:
+            raise BenchError("cv: nothing to save before fit")
         return {"sigma": self.sigma, "rho": self.rho}
 
     def set_state(self, state: dict) -> None:

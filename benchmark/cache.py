@@ -15,16 +15,15 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import sys
-import tempfile
 from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 
-from benchmark.storage import check_files, describe, file_record, make_temp_dir, record_files, remove_stale, temp_prefix
-from benchmark.windowing import SampleIndex, TrackArrays, build_index
+from benchmark.files import atomic_dir, atomic_write
+from benchmark.storage import check_files, describe, file_record, record_files
+from benchmark.windowing import SampleIndex, TrackArrays
 
 INDEX_VERSION = "1"
 SCORING_ONLY = {"name", "description", "error_frame", "horizon", "mode", "horizon_steps"}
@@ -101,24 +100,11 @@ def load_or_build(adapter, data_dir, options: dict, protocol, rebuild=False, pro
             return _load(directory)
         except CorruptCache as exc:
             warn(f"{directory}: corrupt cache entry ({exc}); rebuilding it")
-    if hasattr(adapter, "index"):          # pre-windowed formats (.mat files) bring their own index
-        tracks, index, recordings = adapter.index(data_dir, options, protocol, progress=progress)
-    else:
-        data = adapter.load(data_dir, options, progress=progress)
-        tracks, index = build_index(data, protocol, progress=progress)
-        recordings = data.recordings
+    tracks, index, recordings = adapter.index(data_dir, options, protocol, progress=progress)
     meta = {"key": key, "fingerprint": fingerprint, "rows": int(len(tracks.frame)),
             "recordings": {str(k): v for k, v in recordings.items()}}
-    remove_stale(directory.parent, ".building-")
-    tmp = make_temp_dir(directory.parent, ".building-")
-    try:
+    with atomic_dir(directory) as tmp:
         _save(tmp, tracks, index, meta)
-        if directory.exists():
-            shutil.rmtree(directory)
-        tmp.rename(directory)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
     return _load(directory)
 
 
@@ -152,21 +138,10 @@ def load_or_build_row_features(cache_dir, tracks: TrackArrays, protocol, spec, r
     if values.shape != expected or values.dtype != np.float32 or not np.isfinite(values).all():
         raise BenchError(f"row features '{spec.name}' built with shape {values.shape} ({values.dtype}); "
                          f"expected {expected} finite float32")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale(path.parent, f".{path.stem}.")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(f".{path.stem}."), suffix=".npy")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.save(fh, values)
-        record = json.dumps(file_record(tmp))
-        os.replace(tmp, path)
-        tmp_record = f"{tmp}.json"
-        Path(tmp_record).write_text(record)
-        os.replace(tmp_record, record_path)
-    finally:
-        for leftover in (tmp, f"{tmp}.json"):
-            if os.path.exists(leftover):
-                os.unlink(leftover)
+    with atomic_write(path) as fh:
+        np.save(fh, values)
+    with atomic_write(record_path, "w") as fh:       # after the array: a missing record means rebuild
+        json.dump(file_record(path), fh)
     return np.load(path, mmap_mode="r")
 
 

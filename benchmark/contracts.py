@@ -208,8 +208,12 @@ class Predictor(ABC):
 
     name: str = "?"
     description: str = ""
+    # part of every result's configuration key: bump it when a change to the model moves its numbers
+    version: str = "1"
     # options that make the model small and fast enough for the registry-driven test
     tiny_options: dict = {}
+    # True: trained by a plain `bench run` (no --models); ablations and variants leave it False
+    in_default_run: bool = False
     # the options the model takes, {name: benchmark.options.Option} (types, ranges, choices);
     # None = not declared: options are passed on unchecked
     option_specs: dict | None = None
@@ -244,6 +248,11 @@ class Predictor(ABC):
     @abstractmethod
     def set_state(self, state: dict) -> None: ...
 
+    def training_report(self) -> dict | None:
+        """How the last `fit` went (steps, epochs, wall seconds, validation curve, stopping reason),
+        stored in the result JSON as `training`; None for models without a training loop."""
+        return None
+
     def row_feature_specs(self) -> list[RowFeatureSpec]:
         """The per-row features this model reads from `Batch.row_features` (none by default).
 
@@ -253,11 +262,10 @@ class Predictor(ABC):
         return []
 
     def save(self, path: Path) -> None:
-        path = Path(path)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        with open(tmp, "wb") as fh:
+        from benchmark.files import atomic_write
+
+        with atomic_write(path) as fh:
             pickle.dump({"model": self.name, "state": self.get_state()}, fh)
-        tmp.replace(path)
 
     def load(self, path: Path) -> Predictor:
         with open(path, "rb") as fh:

@@ -89,11 +89,14 @@ class Option:
         name = _kind_name(self.kind)
         if self.choices is not None:
             return f"one of {', '.join(str(c) for c in self.choices)}"
+        def show(v):
+            return str(int(v)) if self.kind is int else f"{v:g}"
+
         parts = []
         if self.low is not None:
-            parts.append(f"{'>' if self.above else '>='} {self.low:g}")
+            parts.append(f"{'>' if self.above else '>='} {show(self.low)}")
         if self.high is not None:
-            parts.append(f"<= {self.high:g}")
+            parts.append(f"<= {show(self.high)}")
         text = f"{name} {' and '.join(parts)}" if parts else name
         return text + (" or none" if self.none else "")
 

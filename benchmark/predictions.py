@@ -4,14 +4,15 @@
 Layout of `<result>.preds/`: ids (N, 3) int64; lat, lon (N,) int64; subset (N,) int8;
 fut (N, T, 2), fut_mask (N, T); hist (N, H, 2); nbr_pos (N, G, 2) neighbour positions at t and
 nbr_mask (N, G); mu, sigma (N, K, T, 2), rho (N, K, T), probs (N, K) float32; optional
-lat_probs, lon_probs, step_probs, point, attention; mode_maneuvers (K, 2); checksums.json, the
-size and CRC-32 of every array (benchmark.storage).
+lat_probs, lon_probs; every array of Prediction.extras under its own name (step_probs, point,
+attention, filtered_probs, ...); mode_maneuvers (K, 2); checksums.json, the size and CRC-32 of
+every array (benchmark.storage).
 
 Arrays are appended to their files batch by batch (plain writes, not memory maps: a full disk is
-an error, not a bus error) into `.<result>.preds.<pid>-*/`, which is renamed into place when
-complete. The size of the whole directory is known at the first batch; it is checked against the
-free space, and the files are allocated, before anything is written. A temporary directory left
-by a killed run is removed by the next writer into the same folder.
+an error, not a bus error) into a temporary sibling directory (benchmark.files), which is renamed
+into place when complete. The size of the whole directory is known at the first batch; it is
+checked against the free space, and the files are allocated, before anything is written. A
+temporary directory left by a killed run is removed by the next writer of the same result.
 
 `load_predictions` checks every array against checksums.json: a corrupted, truncated or missing
 array is BadInput (one line naming the file).
@@ -31,12 +32,15 @@ import numpy as np
 
 from benchmark.contracts import Batch, Prediction
 from benchmark.errors import BadInput, BenchError
-from benchmark.storage import check_files, check_free_space, file_record, make_temp_dir, remove_stale, write_error
+from benchmark.files import replace_dir, temporary_sibling_dir
+from benchmark.storage import check_files, check_free_space, file_record, write_error
 
 CHECKSUMS = "checksums.json"
 
 OPTIONAL = ("lat_probs", "lon_probs")
-EXTRAS = ("step_probs", "point", "attention")
+# the arrays that are not a model's extras: every other array of a directory is one
+STORED = ("ids", "lat", "lon", "subset", "fut", "fut_mask", "hist", "nbr_pos", "nbr_mask", "mu", "sigma", "rho",
+          "probs", *OPTIONAL, "mode_maneuvers")
 
 
 def preds_dir(result_json: Path) -> Path:
@@ -51,9 +55,10 @@ def _arrays(pred: Prediction, batch: Batch) -> dict:
     for name in OPTIONAL:
         if getattr(pred, name) is not None:
             out[name] = getattr(pred, name)
-    for name in EXTRAS:
-        if name in pred.extras:
-            out[name] = pred.extras[name]
+    for name, value in pred.extras.items():
+        if name in STORED:
+            raise BenchError(f"a model returned an extra named '{name}', the name of a stored array; rename it")
+        out[name] = value
     return {k: (np.asarray(v, np.float32) if np.asarray(v).dtype.kind == "f" else np.asarray(v))
             for k, v in out.items()}
 
@@ -110,9 +115,10 @@ class PredictionWriter:
 
     def __init__(self, target: Path, n: int):
         self.target, self.n, self.filled, self.files = Path(target), n, 0, {}
-        self.prefix = f".{self.target.name}."
-        remove_stale(self.target.parent, self.prefix)
-        self.tmp = make_temp_dir(self.target.parent, self.prefix)
+        try:
+            self.tmp = temporary_sibling_dir(self.target)
+        except OSError as exc:
+            raise write_error(self.target.parent, exc) from None
         self.mode_maneuvers = None
 
     def add(self, pred: Prediction, batch: Batch):
@@ -152,9 +158,7 @@ class PredictionWriter:
                 np.save(path, np.asarray(self.mode_maneuvers))
                 records[path.name] = file_record(path)
             (self.tmp / CHECKSUMS).write_text(json.dumps(records, indent=1, sort_keys=True) + "\n")
-            if self.target.exists():
-                shutil.rmtree(self.target)
-            self.tmp.rename(self.target)
+            replace_dir(self.tmp, self.target)
         except OSError as exc:
             raise write_error(self.target, exc, "cannot write the predictions") from None
 
@@ -208,7 +212,7 @@ def load_predictions(directory: Path) -> dict:
 
 
 def as_prediction(arrays: dict, rows=slice(None)) -> Prediction:
-    extras = {k: np.asarray(arrays[k][rows]) for k in EXTRAS if k in arrays}
+    extras = {k: np.asarray(arrays[k][rows]) for k in arrays if k not in STORED}
     return Prediction(*(np.asarray(arrays[k][rows], np.float64) for k in ("mu", "sigma", "rho", "probs")),
                       lat_probs=np.asarray(arrays["lat_probs"][rows]) if "lat_probs" in arrays else None,
                       lon_probs=np.asarray(arrays["lon_probs"][rows]) if "lon_probs" in arrays else None,

@@ -4,57 +4,89 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import platform
 import subprocess
 import sys
-import tempfile
 from importlib import metadata
 from pathlib import Path
 
 from benchmark.errors import BadInput
-from benchmark.storage import remove_stale, temp_prefix, write_error
+from benchmark.files import atomic_write
+from benchmark.storage import write_error
 
 SCHEMA_VERSION = 1
+# The numerics of the core (windowing, scoring, metrics, the runner's data flow): bump it by hand
+# whenever a change there moves any stored number. It goes into every configuration key together
+# with the model's and the dataset adapter's own `version`, so a stored result is reused only when
+# the current code would produce it (a hash of the sources would invalidate every result at every
+# commit, also for edits that change no number).
+NUMERICS_VERSION = "2"
 
 
 def write_json(path: Path, obj) -> None:
-    """Write via a temporary file in the same directory and rename: never half-written.
-
-    The file gets the user's normal permissions (0666 less the umask, as `open` would give), not
-    the temporary file's 0600. An OSError (full disk, read-only folder) is one BenchError.
-    """
-    path = Path(path)
-    prefix = f".{path.name}."
+    """Write via a temporary file in the same directory and rename: never half-written; with the
+    user's normal permissions (benchmark.files). An OSError (full disk, read-only folder) is one
+    BenchError naming the file."""
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        remove_stale(path.parent, prefix)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(prefix), suffix=".tmp")
-    except OSError as exc:
-        raise write_error(path, exc) from None
-    try:
-        with os.fdopen(fd, "w") as fh:
+        with atomic_write(path, "w") as fh:
             json.dump(obj, fh, indent=1, sort_keys=True)
             fh.write("\n")
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
     except OSError as exc:
         raise write_error(path, exc) from None
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
+def code_identity(model_cls, adapter) -> dict:
+    """The versions of the code that produce a result: the core's NUMERICS_VERSION, the model's
+    and the adapter's own `version` attributes (bumped by hand when their numbers change)."""
+    return {"numerics": NUMERICS_VERSION, "model": str(getattr(model_cls, "version", "1")),
+            "adapter": str(getattr(adapter, "version", "1"))}
 
 
-def config_key(model, dataset, protocol: dict, profile, seed, data_fingerprint, options, train_fraction) -> str:
-    text = json.dumps([model, dataset, protocol, profile, seed, data_fingerprint, options, train_fraction],
+def config_key(model, dataset, protocol: dict, profile, seed, data_fingerprint, options, train_fraction,
+               code: dict) -> str:
+    """Hash of everything that decides a result's numbers, the code's identity (`code_identity`) included."""
+    text = json.dumps([model, dataset, protocol, profile, seed, data_fingerprint, options, train_fraction, code],
                       sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def vehicle_sums(scores, protocol) -> dict:
+    """Compact per-vehicle error sums of the overall test set, for bootstraps across results.
+
+    {"steps": [the future steps the horizon rule reads], "rows": one string per test vehicle,
+    "<vehicle id> <summed squared error per step...> <valid samples per step...>"}. The 'point'
+    rule reads the horizon steps only; 'window' every step up to the last horizon. A horizon RMSE
+    is sqrt(sum sq_err / sum count) over the (weighted) vehicles per step, then reduced to horizons
+    with the protocol's rule. One line per vehicle keeps the result file small.
+    """
+    import numpy as np
+
+    steps = list(protocol.horizon_steps)
+    if protocol.horizon != "point":
+        steps = list(range(steps[-1] + 1))
+    vehicles, cluster = np.unique(scores.vehicle, return_inverse=True)
+    sq = np.where(scores.mask, scores.sq, 0.0)[:, steps]
+    count = scores.mask[:, steps].astype(np.int64)
+    sq_sum = np.zeros((len(vehicles), len(steps)))
+    count_sum = np.zeros((len(vehicles), len(steps)), np.int64)
+    np.add.at(sq_sum, cluster, sq)
+    np.add.at(count_sum, cluster, count)
+    rows = [" ".join([str(int(v))] + [f"{x:.9g}" for x in sq_row] + [str(int(c)) for c in c_row])
+            for v, sq_row, c_row in zip(vehicles, sq_sum, count_sum)]
+    return {"steps": steps, "rows": rows}
+
+
+def read_vehicle_sums(per_vehicle: dict):
+    """(vehicle ids (V,) int64, sq_err (V, C), count (V, C)) of a result's `per_vehicle`."""
+    import numpy as np
+
+    n = len(per_vehicle["steps"])
+    parts = [row.split() for row in per_vehicle["rows"]]
+    if any(len(p) != 1 + 2 * n for p in parts):
+        raise ValueError(f"per-vehicle rows must hold a vehicle id and 2 x {n} numbers")
+    vehicles = np.array([int(p[0]) for p in parts], np.int64)
+    values = np.array([[float(x) for x in p[1:]] for p in parts], float).reshape(len(parts), 2 * n)
+    return vehicles, values[:, :n], values[:, n:]
 
 
 def variant_label(options: dict, train_fraction: float) -> str:

@@ -22,7 +22,15 @@ from benchmark.contracts import FitContext, random_fraction
 from benchmark.errors import BadInput, BenchError
 from benchmark.predictions import PredictionWriter, preds_dir
 from benchmark.protocol import canonical_field, with_overrides
-from benchmark.results import config_key, provenance, result_path, variant_label, write_json
+from benchmark.results import (
+    code_identity,
+    config_key,
+    provenance,
+    result_path,
+    variant_label,
+    vehicle_sums,
+    write_json,
+)
 from benchmark.scoring import SampleScores, score_batch, summarise
 from benchmark.storage import check_writable_dir
 from benchmark.windowing import split_sets
@@ -62,10 +70,10 @@ def sort_overrides(sets: dict, models: list, adapter, protocol):
                 per_model[m][option] = value
         elif canonical_field(key) in protocol_fields:
             proto[key] = value
-        elif key in getattr(adapter, "option_names", ()):
+        elif key in adapter.option_names:
             data[key] = value
         else:
-            valid = sorted(protocol_fields | set(getattr(adapter, "option_names", ())))
+            valid = sorted(protocol_fields | set(adapter.option_names))
             raise BenchError(f"--set {key}: not a protocol field, a {adapter.name} option or MODEL.option; "
                              f"valid keys: {', '.join(valid)}")
     return proto, data, per_model
@@ -102,7 +110,7 @@ def check_usable(tracks, index, meta, protocol, adapter):
         what = (f"no usable vehicle: none has {protocol.min_past_rows + 1} rows ({protocol.min_past_rows} "
                 "frames of history) and a later frame")
         source = info.get("source", f"recording {number}")
-        if not getattr(adapter, "allow_unusable_recordings", False) or not with_samples:
+        if not adapter.allow_unusable_recordings or not with_samples:
             raise BadInput(source, what)
         print(f"bench: warning: {source}: {what}; it adds no sample", file=sys.stderr)
 
@@ -129,8 +137,7 @@ def validate(cfg: RunConfig):
     proto_sets, data_options, model_options = sort_overrides(cfg.sets, cfg.models, adapter, base)
     protocol = with_overrides(base, proto_sets)
     adapter.check_protocol(protocol)
-    if hasattr(adapter, "parse_options"):
-        adapter.parse_options(data_options)
+    adapter.check_options(data_options)
     for name, cls in classes.items():
         cls.check_options(model_options[name])
     check_writable_dir(cfg.out)
@@ -162,20 +169,34 @@ def run(cfg: RunConfig) -> list[dict]:
     protocol, adapter, data_options, model_options, splits, meta = prepare(cfg)
     results = []
     for name in cfg.models:
-        key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, meta["fingerprint"],
-                         model_options[name], cfg.train_fraction)
-        draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(),
-                 "profile": cfg.profile, "seed": cfg.seed,
-                 "variant": variant_label(model_options[name], cfg.train_fraction)}
-        path = result_path(cfg.out, draft)
-        if path.exists() and not cfg.force:
-            old = json.loads(path.read_text())
-            if old.get("config_key") == key:
-                print(f"{name}: reusing {path} (same configuration; --force to redo)")
-                results.append(old)
-                continue
+        key, path = planned(cfg, name, protocol, adapter, meta["fingerprint"], model_options[name])
+        old = finished(path, key)
+        if old is not None and not cfg.force:
+            print(f"{name}: reusing {path} (same configuration and code; --force to redo)")
+            results.append(old)
+            continue
         results.append(run_model(cfg, name, protocol, model_options[name], splits, meta, key, path))
     return results
+
+
+def planned(cfg: RunConfig, name: str, protocol, adapter, fingerprint: str, options: dict) -> tuple[str, Path]:
+    """(configuration key, result path) of model `name` in `cfg`: what `run` writes and checks."""
+    key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, fingerprint, options,
+                     cfg.train_fraction, code_identity(registry.model(name), adapter))
+    draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(), "profile": cfg.profile,
+             "seed": cfg.seed, "variant": variant_label(options, cfg.train_fraction)}
+    return key, result_path(cfg.out, draft)
+
+
+def finished(path: Path, key: str) -> dict | None:
+    """The stored result at `path` if it has configuration key `key` (else None: it is to be run)."""
+    if not path.exists():
+        return None
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return old if isinstance(old, dict) and old.get("config_key") == key else None
 
 
 def with_row_features(predictor, splits: dict, protocol, meta: dict, cfg) -> dict:
@@ -223,6 +244,9 @@ def run_model(cfg, name, protocol, options, splits, meta, key, path) -> dict:
         "samples": {s: len(v) for s, v in splits.items()} | {"train_used": len(train)},
         "splits": summarise(scores, protocol, n_boot=cfg.n_boot, seed=cfg.seed),
         "train_seconds": round(train_seconds, 3), "eval_seconds": round(eval_seconds, 3),
+        "code": code_identity(cls, registry.dataset(cfg.dataset)),
+        "per_vehicle": vehicle_sums(scores, protocol),
+        "training": predictor.training_report(),
         "provenance": provenance(),
         "predictions": preds_dir(path).name,
     }

@@ -7,16 +7,13 @@ which a hash of sampled blocks would miss. CRC-32 detects every burst error up t
 misses a random corruption with probability 2^-32: it guards against disks, copies and
 interrupted writes, not against someone forging a file.
 
-Temporary files and directories carry the writer's process id in their name
-(`<prefix><pid>-<random>`); `remove_stale` deletes the ones whose process is gone, so a run killed
-while writing leaves nothing that survives the next run, and a concurrent run's files are kept.
+Temporary names (and the removal of those a killed run left) are benchmark.files'.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 import zlib
 from pathlib import Path
 
@@ -79,60 +76,6 @@ def describe(problem: tuple[str, str]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# Temporary names
-
-def temp_prefix(prefix: str) -> str:
-    return f"{prefix}{os.getpid()}-"
-
-
-def make_temp_dir(parent, prefix: str) -> Path:
-    """A new directory `parent/<prefix><pid>-<random>` (parent created if needed)."""
-    parent = Path(parent)
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        return Path(tempfile.mkdtemp(dir=parent, prefix=temp_prefix(prefix)))
-    except OSError as exc:
-        raise write_error(parent, exc) from None
-
-
-def _pid_alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:          # exists, owned by someone else
-        return True
-    return True
-
-
-def remove_stale(parent, prefix: str) -> list[Path]:
-    """Delete entries `parent/<prefix><pid>-*` whose process no longer runs; return them."""
-    parent = Path(parent)
-    removed = []
-    try:
-        entries = list(parent.iterdir())
-    except OSError:
-        return removed
-    for entry in entries:
-        if not entry.name.startswith(prefix):
-            continue
-        pid_text = entry.name[len(prefix):].split("-", 1)[0]
-        if not pid_text.isdigit() or _pid_alive(int(pid_text)):
-            continue
-        try:
-            if entry.is_dir() and not entry.is_symlink():
-                shutil.rmtree(entry)
-            else:
-                entry.unlink()
-            removed.append(entry)
-        except OSError:
-            pass
-    return removed
-
-
-# ---------------------------------------------------------------------------------------------
 # Space and write errors
 
 def write_error(path, exc: OSError, what: str = "cannot write") -> BenchError:
@@ -165,10 +108,10 @@ def check_writable_dir(path, flag: str = "--out") -> None:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise BenchError(f"{flag} {path}: exists and is not a directory")
+    probe = path / f".write-test.{os.getpid()}"
     try:
         path.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=path, prefix=temp_prefix(".write-test-"))
-        os.close(fd)
+        os.close(os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
         os.unlink(probe)
     except OSError as exc:
         raise BenchError(f"{flag} {path}: not writable ({exc.strerror or exc})") from None

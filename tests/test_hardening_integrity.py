@@ -78,14 +78,13 @@ def test_corrupt_index_cache_is_rebuilt_with_the_same_numbers(clean_run, ngsim_d
     assert "warning" not in capsys.readouterr().err
 
 
-def test_cache_build_removes_the_temporary_folder_of_a_killed_build(ngsim_dir, tmp_path, capsys):
-    index = cache_root() / "index"
-    index.mkdir(parents=True)
-    dead = index / ".building-999999999-abc"          # no such process id
+def test_cache_build_removes_the_temporary_folder_of_a_killed_build(clean_run, ngsim_dir, capsys):
+    out, entry, before = clean_run
+    dead = entry.parent / f".{entry.name}.999999999-abc"          # no such process id
     dead.mkdir()
     (dead / "tracks.pos.npy").write_bytes(b"x" * 1000)
-    assert run_cv(ngsim_dir, tmp_path / "runs") == 0
-    assert not dead.exists()
+    assert run_cv(ngsim_dir, out, "--rebuild-cache") == 0
+    assert not dead.exists() and overall(out) == before
 
 
 class Builder:

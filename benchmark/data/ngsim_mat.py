@@ -473,6 +473,7 @@ class NgsimMatAdapter(DatasetAdapter):
                    "splits and labels as given")
     version = "1"
     option_names = ("location",)
+    prewindowed = True
 
     def check_protocol(self, protocol) -> None:
         check_from_file(protocol)
@@ -489,7 +490,8 @@ class NgsimMatAdapter(DatasetAdapter):
                          "or vehicle sizes): they can be run and exported, not loaded as a track table")
 
     def index(self, data_dir, options, protocol, progress=False):
-        """(TrackArrays, SampleIndex, recordings) straight from the files (used by the cache)."""
+        """(TrackArrays, SampleIndex, recordings) straight from the files (the protocol's split and
+        label rules must be 'from-file')."""
         from tqdm import tqdm
 
         paths = self.files(data_dir, options)

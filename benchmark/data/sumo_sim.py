@@ -716,19 +716,25 @@ class SimUs101Adapter(DatasetAdapter):
         data.meta["noise"] = noise
         return data
 
+    def check_options(self, options: dict) -> None:
+        self.parse_options(options)
+
     @staticmethod
     def parse_options(options: dict) -> tuple[float, int, str]:
-        """(minutes, seed, noise) from `--set` values (strings or numbers)."""
-        try:
-            minutes = float(options.get("minutes", DEFAULT_MINUTES))
-            seed = int(options.get("seed", 0))
-        except (TypeError, ValueError):
-            raise BenchError(f"sim-us101: --set minutes=<number> seed=<integer>, got {options}") from None
-        if seed < 0:
-            raise BenchError(f"sim-us101: --set seed={seed}: expected an integer >= 0")
-        noise = str(options.get("noise", DEFAULT_NOISE))
-        if noise not in NOISE_OPTIONS:
-            raise BenchError(f"sim-us101: --set noise={noise}: expected one of {', '.join(NOISE_OPTIONS)}")
+        """(minutes, seed, noise) from `--set` values (strings or numbers), by the core's parser."""
+        from benchmark.options import Option
+
+        declared = {"minutes": Option(float, low=0, above=True), "seed": Option(int, low=0, high=2 ** 32 - 1),
+                    "noise": Option(str, choices=NOISE_OPTIONS)}
+        defaults = {"minutes": DEFAULT_MINUTES, "seed": 0, "noise": DEFAULT_NOISE}
+        values = {}
+        for key, option in declared.items():
+            value = options.get(key, defaults[key])
+            try:
+                values[key] = option.parse(value)
+            except ValueError as exc:
+                raise BenchError(f"sim-us101: --set {key}={value}: {exc}") from None
+        minutes, seed, noise = values["minutes"], values["seed"], values["noise"]
         periods(minutes)  # validates
         return minutes, seed, noise
 
@@ -793,13 +799,7 @@ def _check_matches(meta_path: Path, minutes: float, seed: int, version: str) -> 
 
 def _simulate_atomically(directory: Path, minutes: float, seed: int, progress: bool) -> None:
     """Simulate into a sibling temporary directory renamed into place: no half-written dataset."""
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=".simulating-"))
-    try:
+    from benchmark.files import atomic_dir
+
+    with atomic_dir(directory) as tmp:     # an existing `directory` is empty (checked by the caller)
         simulate(tmp, minutes=minutes, seed=seed, progress=progress)
-        if directory.is_dir():
-            directory.rmdir()  # empty (checked by the caller)
-        tmp.rename(directory)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
