@@ -16,6 +16,7 @@ from torch import Tensor
 
 from bat.model import BATConfig, BATNetwork
 from benchmark.errors import BenchError
+from benchmark.options import Option
 from benchmark.training import (
     QUICK_SCHEDULE,
     NetOutput,
@@ -44,6 +45,7 @@ class BAT(TorchPredictor):
     in_default_run = True
     description = "BAT (Liao et al. 2024), implemented from the paper: model E, all modules, polar frame"
     option_defaults = {"radius_ft": 25.0, **_SIZE_DEFAULTS}
+    option_specs = {"radius_ft": Option(float, low=0), **{name: Option(int, low=1) for name in _SIZE_DEFAULTS}}
     # small layers for the registry-driven contract check (benchmark.testing.check_predictor)
     tiny_options = {**TorchPredictor.tiny_options, "position_embedding": "8", "behaviour_embedding": "4",
                     "behaviour_hidden": "6", "interaction_hidden": "10", "position_hidden": "12",

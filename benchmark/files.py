@@ -3,7 +3,9 @@ version or the new one, never a half-written one.
 
 Everything is written under a temporary name in the target's own directory (the same file
 system, so the final rename is atomic) and renamed into place only when complete; on an error the
-temporary is removed and the target is left as it was.
+temporary is removed and the target is left as it was. A temporary name carries the writer's
+process id (`.<name>.<pid>-<random>`): the next writer of the same target removes those whose
+process is gone (a run killed mid-write), and keeps those of a concurrent run.
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ def atomic_write(path, mode: str = "wb") -> Iterator:
     an error. The parent directory is created if needed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    remove_stale(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_temp_prefix(path), suffix=".tmp")
     try:
         os.chmod(tmp, _FILE_MODE)
         with os.fdopen(fd, mode) as fh:
@@ -46,7 +49,46 @@ def temporary_sibling_dir(path) -> Path:
     """A new empty directory next to `path` (the parent is created if needed), for `replace_dir`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
+    remove_stale(path)
+    return Path(tempfile.mkdtemp(dir=path.parent, prefix=_temp_prefix(path)))
+
+
+def _temp_prefix(path: Path) -> str:
+    return f".{path.name}.{os.getpid()}-"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except (ProcessLookupError, OverflowError):     # gone, or not a process id at all
+        return False
+    except PermissionError:                         # someone else's running process
+        return True
+    return True
+
+
+def remove_stale(path) -> list[Path]:
+    """Delete the temporaries `.<name>.<pid>-*` next to `path` whose process no longer runs."""
+    path = Path(path)
+    prefix = f".{path.name}."
+    removed = []
+    try:
+        entries = [e for e in path.parent.iterdir() if e.name.startswith(prefix)]
+    except OSError:
+        return removed
+    for entry in entries:
+        pid = entry.name[len(prefix):].split("-", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid() or _pid_alive(int(pid)):
+            continue
+        try:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+            removed.append(entry)
+        except OSError:
+            pass
+    return removed
 
 
 def replace_dir(tmp: Path, path) -> None:

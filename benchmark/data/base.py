@@ -60,6 +60,15 @@ class DatasetAdapter(ABC):
         tracks, index = build_index(data, protocol, progress=progress)
         return tracks, index, data.recordings
 
+    def check_protocol(self, protocol) -> None:
+        """BenchError if this dataset cannot be windowed under `protocol` (checked before loading)."""
+        return None
+
+    def check_options(self, options: dict) -> None:
+        """BenchError naming a bad dataset option value (checked before loading); the keys are
+        `option_names` (checked by the runner)."""
+        return None
+
     def fingerprint(self, data_dir: Path, options: dict) -> str:
         """Hash of the adapter version, options and the raw files' names, sizes and contents."""
         h = hashlib.sha256(f"{self.name}:{self.version}:{sorted(options.items())}".encode())
