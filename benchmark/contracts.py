@@ -34,6 +34,10 @@ class Batch:
     row_features {name: (B, 1+G, H, C) float32}  per-row features a model asked for (see
              `RowFeatureSpec`) of the ego (index 0) and its G neighbour slots at the H history
              points; 0 where a slot is empty. Empty unless the sample set has them attached.
+    lane_centres (B, L) float32 or None  lateral offset (metres, axis 0) from the ego at t to the
+             centre of each lane at the ego's longitudinal position, lane l (1 = leftmost) at
+             index l-1; NaN where unknown (see benchmark.windowing.LaneCentres). None when the
+             sample set knows no road (synthetic batches).
     """
 
     hist: np.ndarray
@@ -47,6 +51,7 @@ class Batch:
     ids: np.ndarray
     index: np.ndarray
     row_features: dict = field(default_factory=dict)
+    lane_centres: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.hist)
@@ -227,6 +232,11 @@ class Predictor(ABC):
     @abstractmethod
     def set_state(self, state: dict) -> None: ...
 
+    def report(self) -> dict:
+        """What the fit found, JSON-able (e.g. fitted parameters); stored in the result as
+        "model_report". Empty by default."""
+        return {}
+
     def row_feature_specs(self) -> list[RowFeatureSpec]:
         """The per-row features this model reads from `Batch.row_features` (none by default).
 
@@ -289,6 +299,6 @@ class ArraySampleSet(SampleSet):
     def gather(self, indices: np.ndarray) -> Batch:
         idx = np.asarray(indices, dtype=np.int64)
         arrays = {f: getattr(self.batch, f)[idx] for f in Batch.__dataclass_fields__
-                  if f not in ("index", "row_features")}
+                  if f not in ("index", "row_features") and getattr(self.batch, f) is not None}
         features = {name: values[idx] for name, values in self.batch.row_features.items()}
         return Batch(**arrays, index=idx, row_features=features)

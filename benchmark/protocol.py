@@ -52,6 +52,10 @@ class Protocol:
     neighbour_radius_m: float = 30.0
     neighbour_k: int = 39
     neighbour_band_m: float = 3.5
+    # which vehicles may be neighbours: same-split (the reference's per-split track context: only
+    # vehicles of the ego's split) | all (every vehicle on the road; only the split's own vehicles
+    # are samples, so scoring is unchanged in kind)
+    context_vehicles: str = "same-split"
     # coordinate frame of every batch: road (the track table's axes) | ego-heading (ego's heading at
     # t along +y, its right along +x). Heading: direction of the ego's displacement from the latest
     # row >= heading_frames rows back over which it travelled >= heading_min_travel_m

@@ -183,6 +183,7 @@ def run_model(cfg, name, protocol, options, splits, meta, key, path) -> dict:
     result = {
         "kind": "bench-result", "schema": 1, "config_key": key,
         "model": name, "model_description": cls.description, "model_options": options,
+        "model_report": predictor.report(),
         "variant": variant_label(options, cfg.train_fraction),
         "dataset": cfg.dataset, "data_fingerprint": meta["fingerprint"], "data_dir": cfg.data_dir,
         "protocol": protocol.to_dict(), "profile": cfg.profile, "seed": cfg.seed,

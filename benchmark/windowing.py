@@ -10,7 +10,8 @@ Lane-grid rules (CONVENTIONS section 2, the CS-LSTM `preprocess_data.m`):
 - neighbours at the same frame in the lanes left / same / right, |dy| < range, cell
   round((dy + range) / cell) (MATLAB round: halves away from zero); when two vehicles fall in one
   cell the one listed last in the reference (the higher vehicle id) wins;
-- a neighbour counts only if it is in the ego's split and has a full history at that frame.
+- a neighbour counts only if it has a full history at that frame and (context_vehicles
+  "same-split", the reference) is in the ego's split; under "all" any vehicle on the road counts.
 
 Roundabout rules (rounD has no lanes; preset `round2024`; every rule here is a protocol field):
 - ego-heading frame (`frame = "ego-heading"`): every batch's hist, fut and nbrs are rotated per
@@ -377,8 +378,12 @@ def check_same_frame(grid: np.ndarray, rows: np.ndarray, tr: TrackArrays) -> Non
 
 
 def usable_neighbour(cand, ego, tr: TrackArrays, protocol: Protocol) -> np.ndarray:
-    """True where row `cand` is in the split of row `ego` and has a full history (broadcasts)."""
-    return (tr.split[cand] == tr.split[ego]) & (cand - tr.start[cand] >= protocol.hist_frames)
+    """True where row `cand` has a full history and, under context_vehicles "same-split", is in the
+    split of row `ego` (broadcasts)."""
+    full_history = cand - tr.start[cand] >= protocol.hist_frames
+    if protocol.context_vehicles == "all":
+        return full_history
+    return (tr.split[cand] == tr.split[ego]) & full_history
 
 
 def eligible_neighbours(grid, rows, tr: TrackArrays, protocol: Protocol) -> np.ndarray:
@@ -448,12 +453,14 @@ def neighbour_slots(offset: np.ndarray, protocol: Protocol) -> np.ndarray:
 LAYOUTS, FRAMES = ("lane-grid", "nearest-k"), ("road", "ego-heading")
 LAT_RULES, LON_RULES = ("lane-window", "heading-change"), ("speed-ratio", "path-speed-ratio")
 SUBSET_RULES = ("hasan-last-future-lane", "lateral-label")
+CONTEXT_VEHICLES = ("same-split", "all")
 
 
 def check_rules(protocol: Protocol) -> None:
     """BenchError naming the first protocol rule this windowing does not implement."""
     for name, valid in (("neighbour_layout", LAYOUTS), ("frame", FRAMES), ("lat_rule", LAT_RULES),
-                        ("lon_rule", LON_RULES), ("subset_rule", SUBSET_RULES)):
+                        ("lon_rule", LON_RULES), ("subset_rule", SUBSET_RULES),
+                        ("context_vehicles", CONTEXT_VEHICLES)):
         if getattr(protocol, name) not in valid:
             raise BenchError(f"protocol {protocol.name}: {name} '{getattr(protocol, name)}' is not one of "
                              f"{', '.join(valid)}")
@@ -512,13 +519,107 @@ def maneuver_labels(data: TrackData, rows, tr: TrackArrays, travelled, heading, 
     return lat, lon, maneuver_subsets(rows, tr, locations, protocol)
 
 
+LANE_CENTRE_BIN_M = 10.0     # longitudinal bin of the lane-centre table
+LANE_CENTRE_MIN_ROWS = 5     # training rows a bin needs for its own median
+
+
+@dataclass
+class LaneCentres:
+    """Lateral position of every lane's centre along the road, per recording, from the traffic.
+
+    The centre of lane l at longitudinal y is the median x of the training split's rows in lane l
+    (after the protocol's lane collapse) within the LANE_CENTRE_BIN_M bin holding y. A bin with
+    fewer than LANE_CENTRE_MIN_ROWS rows is interpolated linearly along y between the lane's
+    populated bins, and beyond its first (last) populated bin takes that bin's centre. A lane of
+    the recording (1 .. its highest lane number in the table) with no populated bin is placed
+    linearly in the lane number from the lanes known at that bin (interpolated between them,
+    extrapolated beyond them at their mean lane width); with fewer than two known lanes it stays
+    unknown (NaN), as does every lane above the recording's highest. Only training rows' positions
+    are used, so no evaluated vehicle shapes the road geometry. Rows without lane information
+    (lane 0) are ignored.
+
+    recordings (N,) int64 sorted; y0 (N,) metres, start of bin 0 per recording;
+    x (N, L, Y) float64 metres, NaN where unknown; L = highest lane number, lane l at index l-1.
+    """
+
+    recordings: np.ndarray
+    y0: np.ndarray
+    x: np.ndarray
+
+    @property
+    def num_lanes(self) -> int:
+        return self.x.shape[1]
+
+    def at(self, recording: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """(B, L) centre x of every lane at (recording, y) of B points; NaN where unknown."""
+        rec = np.searchsorted(self.recordings, recording)
+        known = (rec < len(self.recordings)) & (self.recordings[np.minimum(rec, len(self.recordings) - 1)]
+                                                == recording)
+        rec = np.minimum(rec, len(self.recordings) - 1)
+        out = np.full((len(y), self.num_lanes), np.nan)
+        if self.x.size == 0:
+            return out
+        b = np.floor((y - self.y0[rec]) / LANE_CENTRE_BIN_M).astype(np.int64)
+        inside = known & (b >= 0) & (b < self.x.shape[2])
+        out[inside] = self.x[rec[inside], :, b[inside]]
+        return out
+
+
+def lane_centres(tr: TrackArrays) -> LaneCentres:
+    """The LaneCentres of a track table (see LaneCentres)."""
+    recordings = np.unique(tr.recording)
+    lanes = int(tr.lane.max()) if len(tr.lane) else 0
+    rec = np.searchsorted(recordings, tr.recording)
+    starts = np.searchsorted(tr.recording, recordings)          # rows are sorted by recording
+    y0 = np.minimum.reduceat(tr.pos[:, 1], starts) if len(recordings) else np.zeros(0)
+    b = np.floor((tr.pos[:, 1] - y0[rec]) / LANE_CENTRE_BIN_M).astype(np.int64)
+    bins = int(b.max()) + 1 if len(b) else 0
+    x = np.full((len(recordings), lanes, bins), np.nan)
+    use = (tr.split == 0) & (tr.lane > 0)
+    if lanes == 0 or not use.any():
+        return LaneCentres(recordings, y0, x)
+    cell = (rec[use] * lanes + tr.lane[use] - 1) * bins + b[use]
+    order = np.lexsort((tr.pos[use, 0], cell))
+    cell, xs = cell[order], tr.pos[use, 0][order]
+    first = np.flatnonzero(first_of_groups(cell))
+    count = np.diff(np.r_[first, len(cell)])
+    mid_lo, mid_hi = first + (count - 1) // 2, first + count // 2
+    median = 0.5 * (xs[mid_lo] + xs[mid_hi])
+    enough = count >= LANE_CENTRE_MIN_ROWS
+    flat = x.reshape(-1)
+    flat[cell[first][enough]] = median[enough]
+    grid = np.arange(bins)
+    for r in range(len(recordings)):
+        for lane in range(lanes):
+            row = x[r, lane]
+            good = np.flatnonzero(np.isfinite(row))
+            if len(good):
+                row[:] = np.interp(grid, good, row[good])
+    # lanes of a recording without training traffic: linear in the lane number from the others
+    top = np.maximum.reduceat(tr.lane, starts)
+    for r in range(len(recordings)):
+        block = x[r, :top[r]]
+        for column in np.flatnonzero(np.isnan(block).any(0)):
+            known = np.flatnonzero(np.isfinite(block[:, column]))
+            if len(known) < 2:
+                continue
+            values = block[known, column]
+            width = (values[-1] - values[0]) / (known[-1] - known[0])
+            lane = np.arange(len(block))
+            filled = np.interp(lane, known, values)
+            filled = np.where(lane < known[0], values[0] + (lane - known[0]) * width, filled)
+            block[:, column] = np.where(lane > known[-1], values[-1] + (lane - known[-1]) * width, filled)
+    return LaneCentres(recordings, y0, x)
+
+
 class WindowedSplit(SampleSet):
     """The samples of one split, gathering batches from the shared arrays."""
 
     def __init__(self, tracks: TrackArrays, index: SampleIndex, positions: np.ndarray, protocol: Protocol,
-                 row_features: dict | None = None):
+                 row_features: dict | None = None, lanes: LaneCentres | None = None):
         self.tracks, self.index, self.positions, self.protocol = tracks, index, positions, protocol
         self.row_features = dict(row_features or {})
+        self._lanes = lanes
         ds = protocol.downsample
         self.hist_offsets = np.arange(-protocol.hist_frames, 1, ds)
         self.fut_offsets = np.arange(ds, protocol.fut_frames + 1, ds)
@@ -530,7 +631,23 @@ class WindowedSplit(SampleSet):
                 raise BenchError(f"row features '{name}' have shape {values.shape}; expected "
                                  f"({len(self.tracks.frame)}, C), one row per track-table row")
         return WindowedSplit(self.tracks, self.index, self.positions, self.protocol,
-                             {**self.row_features, **features})
+                             {**self.row_features, **features}, self.lanes)
+
+    @property
+    def lanes(self) -> LaneCentres:
+        """The lane-centre table of the track table (built on first use; split_sets shares one)."""
+        if self._lanes is None:
+            self._lanes = lane_centres(self.tracks)
+        return self._lanes
+
+    def gather_lane_centres(self, rows: np.ndarray) -> np.ndarray:
+        """(B, L) float32 lateral offset from the ego at t to each lane's centre at the ego's y
+        (lane l at index l-1), NaN where unknown and everywhere in the ego-heading frame."""
+        tr, lanes = self.tracks, self.lanes
+        if self.protocol.frame == "ego-heading":
+            return np.full((len(rows), lanes.num_lanes), np.nan, np.float32)
+        centre = lanes.at(tr.recording[rows], tr.pos[rows, 1])
+        return (centre - tr.pos[rows, 0][:, None]).astype(np.float32)
 
     def gather_row_features(self, rows: np.ndarray, nbr: np.ndarray) -> dict:
         """{name: (B, 1+G, H, C) float32} of the ego rows (B,) and neighbour rows (B, G) (-1 = none)
@@ -569,7 +686,8 @@ class WindowedSplit(SampleSet):
         ids = np.stack([tr.recording[rows], tr.vehicle[rows], tr.frame[rows]], 1)
         return Batch(hist.astype(np.float32), fut.astype(np.float32), fut_mask, nbrs, nbr_mask,
                      ix.lat[s].astype(np.int64), ix.lon[s].astype(np.int64), ix.subset[s], ids, idx,
-                     row_features=self.gather_row_features(rows, nbr) if self.row_features else {})
+                     row_features=self.gather_row_features(rows, nbr) if self.row_features else {},
+                     lane_centres=self.gather_lane_centres(rows))
 
     def rotated(self, samples, hist, fut, nbrs):
         """hist (B, H, 2), fut (B, T, 2), nbrs (B, G, H, 2) in each ego's heading frame at t."""
@@ -584,5 +702,6 @@ class WindowedSplit(SampleSet):
 
 def split_sets(tracks: TrackArrays, index: SampleIndex, protocol: Protocol) -> dict:
     """{'train' | 'val' | 'test': WindowedSplit}."""
-    return {name: WindowedSplit(tracks, index, np.flatnonzero(index.split == code), protocol)
+    lanes = lane_centres(tracks)
+    return {name: WindowedSplit(tracks, index, np.flatnonzero(index.split == code), protocol, lanes=lanes)
             for code, name in enumerate(SPLITS)}

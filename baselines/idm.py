@@ -1,0 +1,285 @@
+"""`idm`: the Intelligent Driver Model rolled forward behind the same-lane leader.
+
+Longitudinal (axis 1). The ego starts at y = 0 with the speed of its last history interval (as
+`cv`); its acceleration is the IDM (Treiber, Hennecke & Helbing 2000) with exponent delta = 4:
+
+    dv/dt = a [1 - (v / v0)^4 - (s* / s)^2],   s* = s0 + max(0, v T + v (v - vL) / (2 sqrt(a b)))
+
+s = yL - y is the front-to-front distance to the leader (the batches carry no vehicle lengths, so
+the fitted s0 includes the leader's length); without a leader the interaction term is dropped
+(free road). The leader is the nearest vehicle ahead (dy > 0) in the ego's grid column (the middle
+column, same lane) at t, predicted at constant velocity (its last history interval, clipped at 0);
+`protocol.grid_range_m` bounds how far ahead one can be seen. Integration: SUBSTEPS ballistic
+steps per window step (v clipped at 0, s floored at MIN_GAP_M); the acceleration is floored at
+-MAX_BRAKE_MS2.
+
+Lateral (axis 0): `immkf-road`'s lane-keeping model as a deterministic forecast, a critically damped
+spring from the last history interval's lateral speed toward the nearest known lane centre
+(`Batch.lane_centres`; the ego's position at t where none is known), with time constant
+``lat_tau``.
+
+Fitting. v0, T, s0, a, b by L-BFGS-B (log coordinates, bounded; finite differences) minimising the
+mean squared longitudinal error over the observed future steps of a seeded training subsample;
+``lat_tau`` by a bounded scalar search of the mean squared lateral error. Spread: per future step
+the standard deviations and correlation of the training residuals about the forecast (moments about
+zero, as `cv`), so the NLL is a real one.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+from scipy.optimize import minimize, minimize_scalar
+
+from baselines.immkf_road import lane_keeping_forecast, lane_targets, parse_options, subsample
+from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet
+from benchmark.errors import BenchError
+
+SUBSTEPS = 4
+MIN_GAP_M = 0.1
+MAX_BRAKE_MS2 = 9.0
+MIN_SIGMA_M = 1e-3
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """v0 m/s desired speed, T s time headway, s0 m minimum front-to-front gap, a m/s^2 maximum
+    acceleration, b m/s^2 comfortable deceleration, lat_tau s lane-keeping time constant."""
+
+    v0: float = 30.0
+    T: float = 1.5
+    s0: float = 7.0
+    a: float = 1.0
+    b: float = 1.5
+    lat_tau: float = 2.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+IDM_FIELDS = ("v0", "T", "s0", "a", "b")
+BOUNDS = {"v0": (1.0, 60.0), "T": (0.05, 5.0), "s0": (0.1, 30.0), "a": (0.05, 6.0), "b": (0.05, 10.0)}
+LAT_TAU_BOUNDS = (0.2, 30.0)
+
+
+# ----------------------------------------------------------------------------- batch inputs
+
+def same_lane_leader(batch: Batch, protocol) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(has (B,) bool, gap (B,) m, speed (B,) m/s) of the nearest neighbour ahead in the ego's column."""
+    cells = protocol.grid_cells
+    middle = protocol.grid_lanes // 2
+    slots = np.arange(middle * cells, (middle + 1) * cells)
+    nbrs = np.asarray(batch.nbrs[:, slots], dtype=np.float64)            # (B, C, H, 2)
+    present = np.asarray(batch.nbr_mask[:, slots])
+    dy = nbrs[:, :, -1, 1]
+    ahead = present & (dy > 0)
+    masked = np.where(ahead, dy, np.inf)
+    pick = np.argmin(masked, 1)
+    rows = np.arange(len(batch))
+    has = np.isfinite(masked[rows, pick])
+    gap = np.where(has, masked[rows, pick], np.inf)
+    speed = (nbrs[rows, pick, -1, 1] - nbrs[rows, pick, -2, 1]) / protocol.dt
+    return has, gap, np.where(has, np.maximum(speed, 0.0), 0.0)
+
+
+def ego_speeds(hist: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lateral, longitudinal) speed (B,) each from the last history interval, m/s."""
+    h = np.asarray(hist, dtype=np.float64)
+    v = (h[:, -1] - h[:, -2]) / dt
+    return v[:, 0], v[:, 1]
+
+
+# ----------------------------------------------------------------------------- dynamics
+
+def idm_acceleration(v, gap, dv, has_leader, p: IDMParams):
+    """IDM acceleration (m/s^2) at speed v, gap to the leader, approach rate dv = v - vL."""
+    free = 1.0 - (np.maximum(v, 0.0) / p.v0) ** 4
+    s_star = p.s0 + np.maximum(0.0, v * p.T + v * dv / (2.0 * np.sqrt(p.a * p.b)))
+    interaction = np.where(has_leader, (s_star / np.maximum(gap, MIN_GAP_M)) ** 2, 0.0)
+    return np.maximum(p.a * (free - interaction), -MAX_BRAKE_MS2)
+
+
+def idm_rollout(v0, has_leader, gap0, leader_speed, p: IDMParams, dt: float, steps: int) -> np.ndarray:
+    """(B, T) ego longitudinal positions at the window steps from y = 0, speed v0 (B,) at t."""
+    h = dt / SUBSTEPS
+    v = np.asarray(v0, dtype=np.float64).copy()
+    y = np.zeros_like(v)
+    leader = np.where(has_leader, gap0, 0.0).astype(np.float64)
+    vl = np.asarray(leader_speed, dtype=np.float64)
+    out = np.empty((len(v), steps))
+    for step in range(steps):
+        for _ in range(SUBSTEPS):
+            acc = idm_acceleration(v, leader - y, v - vl, has_leader, p)
+            v_new = np.maximum(v + acc * h, 0.0)
+            y = y + 0.5 * (v + v_new) * h
+            v = v_new
+            leader = leader + vl * h
+        out[:, step] = y
+    return out
+
+
+def predict_mean(hist, has, gap, speed, lane_centres, p: IDMParams, dt: float, steps: int) -> np.ndarray:
+    """(B, T, 2) mean future positions relative to the ego at t."""
+    vx, vy = ego_speeds(hist, dt)
+    lon = idm_rollout(vy, has, gap, speed, p, dt, steps)
+    c0 = lane_targets(lane_centres, len(hist))[:, 0]
+    lat = lane_keeping_forecast(c0, vx, p.lat_tau, dt, steps)
+    return np.stack([lat, lon], -1)
+
+
+# ----------------------------------------------------------------------------- fitting
+
+def _to_vector(p: IDMParams) -> np.ndarray:
+    return np.log([getattr(p, f) for f in IDM_FIELDS])
+
+
+def _from_vector(theta, base: IDMParams) -> IDMParams:
+    return replace(base, **{f: float(np.exp(v)) for f, v in zip(IDM_FIELDS, theta, strict=True)})
+
+
+def fit_idm(v_ego, has, gap, speed, fut_y, fut_mask, dt: float, start: IDMParams = IDMParams(),
+            max_evals: int = 400) -> tuple[IDMParams, float]:
+    """IDM parameters minimising the mean squared longitudinal error; (params, mse m^2)."""
+    steps = fut_y.shape[1]
+
+    def loss(theta):
+        pred = idm_rollout(v_ego, has, gap, speed, _from_vector(theta, start), dt, steps)
+        value = float(((pred - fut_y) ** 2)[fut_mask].mean())
+        return value if np.isfinite(value) else 1e9
+
+    bounds = [tuple(np.log(BOUNDS[f])) for f in IDM_FIELDS]
+    theta0 = np.clip(_to_vector(start), [lo for lo, _ in bounds], [hi for _, hi in bounds])
+    result = minimize(loss, theta0, method="L-BFGS-B", bounds=bounds, options={"maxfun": max_evals})
+    return _from_vector(result.x, start), float(result.fun)
+
+
+def fit_lat_tau(vx, c0, fut_x, fut_mask, dt: float) -> tuple[float, float]:
+    """Lane-keeping time constant minimising the mean squared lateral error; (tau, mse m^2)."""
+    steps = fut_x.shape[1]
+
+    def loss(log_tau):
+        pred = lane_keeping_forecast(c0, vx, float(np.exp(log_tau)), dt, steps)
+        return float(((pred - fut_x) ** 2)[fut_mask].mean())
+
+    result = minimize_scalar(loss, bounds=tuple(np.log(LAT_TAU_BOUNDS)), method="bounded",
+                             options={"xatol": 1e-3})
+    return float(np.exp(result.x)), float(result.fun)
+
+
+# ----------------------------------------------------------------------------- predictor
+
+PROFILE_DEFAULTS = {"quick": {"fit_samples": 5000, "max_evals": 400},
+                    "paper": {"fit_samples": 20000, "max_evals": 800}}
+OPTION_TYPES = {"fit_samples": int, "max_evals": int}
+
+
+class IDM(Predictor):
+    """IDM behind the same-lane leader (CV leader), lane keeping laterally, spread fitted per step."""
+
+    name = "idm"
+    description = ("Intelligent Driver Model behind the same-lane leader (constant-velocity leader, free road "
+                   "without one), lane keeping laterally; IDM parameters and spread fitted on the training split")
+    tiny_options = {"fit_samples": 64, "max_evals": 30}
+
+    def __init__(self, context: FitContext):
+        super().__init__(context)
+        self.settings = parse_options(self.name, context.options, context.profile, OPTION_TYPES, PROFILE_DEFAULTS)
+        self.params: IDMParams | None = None
+        self.sigma = None
+        self.rho = None
+        self.fit_report: dict = {}
+
+    @property
+    def dt(self) -> float:
+        return float(self.context.protocol.dt)
+
+    def inputs(self, batch: Batch):
+        has, gap, speed = same_lane_leader(batch, self.context.protocol)
+        return batch.hist, has, gap, speed, batch.lane_centres
+
+    def fit(self, train: SampleSet, val: SampleSet) -> IDM:
+        batch = subsample(train, self.settings["fit_samples"], self.context.seed, self.name)
+        if not batch.fut_mask.any():
+            raise BenchError(f"{self.name}: the training subsample has no observed future step to fit on")
+        hist, has, gap, speed, lanes = self.inputs(batch)
+        vx, vy = ego_speeds(hist, self.dt)
+        fut = np.asarray(batch.fut, dtype=np.float64)
+        params, lon_mse = fit_idm(vy, has, gap, speed, fut[..., 1], batch.fut_mask, self.dt,
+                                  max_evals=self.settings["max_evals"])
+        c0 = lane_targets(lanes, len(batch))[:, 0]
+        lat_tau, lat_mse = fit_lat_tau(vx, c0, fut[..., 0], batch.fut_mask, self.dt)
+        self.params = replace(params, lat_tau=lat_tau)
+        self._fit_spread(train)
+        self.fit_report = {"train_samples": len(batch), "leader_fraction": float(has.mean()),
+                           "train_lon_mse": lon_mse, "train_lat_mse": lat_mse}
+        return self
+
+    def _fit_spread(self, train: SampleSet) -> None:
+        T = self.context.protocol.fut_len
+        s2, cross, count = np.zeros((T, 2)), np.zeros(T), np.zeros(T)
+        for batch in train.batches(8192):
+            r = np.asarray(batch.fut, dtype=np.float64) - self.mean(batch)
+            m = batch.fut_mask
+            s2 += (r ** 2 * m[..., None]).sum(0)
+            cross += (r[..., 0] * r[..., 1] * m).sum(0)
+            count += m.sum(0)
+        if not count.all():
+            raise BenchError(f"{self.name}: the training split has no sample reaching some future step")
+        self.sigma = np.maximum(np.sqrt(s2 / count[:, None]), MIN_SIGMA_M)
+        self.rho = np.clip(cross / count / (self.sigma[:, 0] * self.sigma[:, 1]), -0.99, 0.99)
+
+    def mean(self, batch: Batch) -> np.ndarray:
+        return predict_mean(*self.inputs(batch), self.params, self.dt, self.context.protocol.fut_len)
+
+    def predict(self, batch: Batch) -> Prediction:
+        if self.params is None:
+            raise BenchError(f"{self.name}: predict called before fit or load")
+        n = len(batch)
+        mu = self.mean(batch)[:, None]
+        sigma = np.broadcast_to(self.sigma, (n, 1) + self.sigma.shape).copy()
+        rho = np.broadcast_to(self.rho, (n, 1, len(self.rho))).copy()
+        return Prediction(mu, sigma, rho, np.ones((n, 1)))
+
+    def report(self) -> dict:
+        if self.params is None:
+            return {}
+        return {"params": self.params.to_dict(), "delta": 4, "fit": dict(self.fit_report),
+                "sigma_m": self.sigma.tolist(), "rho": self.rho.tolist()}
+
+    def get_state(self) -> dict:
+        if self.params is None:
+            raise BenchError(f"{self.name}: nothing to save before fit")
+        return {"params": self.params.to_dict(), "sigma": self.sigma, "rho": self.rho, "dt": self.dt,
+                "fit_report": dict(self.fit_report)}
+
+    def set_state(self, state: dict) -> None:
+        if not np.isclose(state["dt"], self.dt):
+            raise BenchError(f"{self.name}: saved for dt = {state['dt']} s, protocol has dt = {self.dt} s")
+        self.params = IDMParams(**state["params"])
+        self.sigma, self.rho = state["sigma"], state["rho"]
+        self.fit_report = dict(state["fit_report"])
+
+
+def idm_perf_figures(n_samples: int = 4000, seed: int = 0, repeats: int = 3) -> list[dict]:
+    """Prediction samples/s of the vectorised IDM rollout (leader search + 25-step forecast)."""
+    from benchmark.protocol import Protocol
+    from benchmark.testing import synthetic_batch
+
+    protocol = Protocol()
+    batch = synthetic_batch(n_samples, protocol, seed)
+
+    def run():
+        has, gap, speed = same_lane_leader(batch, protocol)
+        predict_mean(batch.hist, has, gap, speed, None, IDMParams(), protocol.dt, protocol.fut_len)
+
+    best = min(_timed(run) for _ in range(repeats))
+    return [{"name": f"idm prediction ({n_samples} samples, {protocol.fut_len} steps x {SUBSTEPS} substeps)",
+             "value": n_samples / best, "unit": "samples/s"}]
+
+
+def _timed(run) -> float:
+    start = time.perf_counter()
+    run()
+    return time.perf_counter() - start

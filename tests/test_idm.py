@@ -1,0 +1,119 @@
+"""idm: analytic cases of the IDM rollout, the leader search, and recovery of known parameters."""
+
+import json
+
+import numpy as np
+import pytest
+
+from baselines.idm import (
+    IDM,
+    IDMParams,
+    fit_idm,
+    fit_lat_tau,
+    idm_acceleration,
+    idm_rollout,
+    same_lane_leader,
+)
+from baselines.immkf_road import lane_keeping_forecast
+from benchmark.contracts import ArraySampleSet, FitContext
+from benchmark.protocol import Protocol
+from benchmark.testing import synthetic_batch
+
+PROTOCOL = Protocol()
+DT = PROTOCOL.dt
+TRUTH = IDMParams(v0=24.0, T=1.2, s0=6.0, a=1.4, b=2.2)
+
+
+def test_free_road_converges_to_the_desired_speed():
+    p = IDMParams(v0=20.0, a=2.0)
+    y = idm_rollout(np.array([5.0, 30.0]), np.zeros(2, bool), np.zeros(2), np.zeros(2), p, DT, 300)
+    speed = np.diff(y, axis=1)[:, -1] / DT
+    np.testing.assert_allclose(speed, 20.0, atol=0.05)
+    assert (np.diff(y, axis=1)[0] > 0).all()
+
+
+def test_follower_behind_a_stopped_leader_stops_before_it():
+    p = IDMParams(v0=30.0, T=1.5, s0=2.0, a=1.0, b=2.0)
+    gap = np.array([40.0, 80.0, 150.0])
+    y = idm_rollout(np.array([15.0, 25.0, 30.0]), np.ones(3, bool), gap, np.zeros(3), p, DT, 300)
+    assert (y < gap[:, None]).all()
+    np.testing.assert_allclose(np.diff(y, axis=1)[:, -1], 0.0, atol=1e-3)       # stopped
+    assert (gap - y[:, -1] > 1.0).all()
+
+
+def test_follower_settles_at_the_equilibrium_gap_behind_a_constant_speed_leader():
+    p = IDMParams(v0=30.0, T=1.5, s0=2.0, a=1.0, b=2.0)
+    vl = 15.0
+    y = idm_rollout(np.array([15.0]), np.ones(1, bool), np.array([60.0]), np.array([vl]), p, DT, 600)
+    # equilibrium: 1 - (v/v0)^4 = (s*/s)^2 with s* = s0 + v T
+    s_eq = (p.s0 + vl * p.T) / np.sqrt(1 - (vl / p.v0) ** 4)
+    gap = 60.0 + vl * 600 * DT - y[0, -1]
+    assert gap == pytest.approx(s_eq, rel=1e-3)
+
+
+def test_idm_acceleration_matches_the_formula():
+    p = IDMParams(v0=25.0, T=1.0, s0=3.0, a=1.5, b=2.5)
+    v, gap, dv = 20.0, 30.0, 2.0
+    s_star = 3.0 + 20.0 * 1.0 + 20.0 * 2.0 / (2 * np.sqrt(1.5 * 2.5))
+    expected = 1.5 * (1 - (20 / 25) ** 4 - (s_star / 30) ** 2)
+    assert idm_acceleration(np.array([v]), np.array([gap]), np.array([dv]), np.array([True]), p)[0] == \
+        pytest.approx(expected, rel=1e-12)
+
+
+def test_leader_is_the_nearest_vehicle_ahead_in_the_ego_column():
+    batch = synthetic_batch(4, PROTOCOL, seed=0, neighbour_rate=0.0)
+    G, cells = PROTOCOL.num_neighbours, PROTOCOL.grid_cells
+    t = (np.arange(PROTOCOL.hist_len) - (PROTOCOL.hist_len - 1)) * DT
+
+    def put(b, slot, dy, speed, dx=0.0):
+        batch.nbr_mask[b, slot] = True
+        batch.nbrs[b, slot] = np.stack([np.full_like(t, dx), dy + speed * t], 1)
+
+    put(0, cells + 9, 20.0, 10.0)
+    put(0, cells + 11, 25.0, 12.0)
+    put(0, cells + 3, -20.0, 10.0)               # behind: not a leader
+    put(1, 9, 10.0, 5.0, dx=-3.7)                # left column: not a leader
+    put(2, cells + 8, 12.0, 8.0)
+    has, gap, speed = same_lane_leader(batch, PROTOCOL)
+    assert has.tolist() == [True, False, True, False]
+    np.testing.assert_allclose(gap[[0, 2]], [20.0, 12.0], atol=1e-5)
+    np.testing.assert_allclose(speed[[0, 2]], [10.0, 8.0], atol=1e-3)
+    assert G == 39
+
+
+def simulated(params: IDMParams, n: int, seed: int):
+    """Noise-free samples from the model: half free road, half behind a constant-speed leader."""
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(5, 32, n)
+    has = rng.random(n) < 0.6
+    gap = rng.uniform(8, 60, n)
+    vl = np.clip(v + rng.normal(0, 4, n), 0, None)
+    fut = idm_rollout(v, has, gap, vl, params, DT, PROTOCOL.fut_len)
+    return v, has, gap, vl, fut
+
+
+def test_fitting_recovers_known_idm_parameters():
+    v, has, gap, vl, fut = simulated(TRUTH, 600, seed=3)
+    fitted, mse = fit_idm(v, has, gap, vl, fut, np.ones(fut.shape, bool), DT, max_evals=600)
+    for name in ("v0", "T", "s0", "a", "b"):
+        assert getattr(fitted, name) == pytest.approx(getattr(TRUTH, name), rel=0.03), name
+    assert mse < 1e-3
+
+
+def test_fitting_recovers_the_lane_keeping_time_constant():
+    rng = np.random.default_rng(0)
+    c0, vx = rng.uniform(-1, 1, 300), rng.normal(0, 0.4, 300)
+    fut = lane_keeping_forecast(c0, vx, 1.7, DT, PROTOCOL.fut_len)
+    tau, _ = fit_lat_tau(vx, c0, fut, np.ones(fut.shape, bool), DT)
+    assert tau == pytest.approx(1.7, rel=1e-3)
+
+
+def test_predictor_fits_on_batches_and_reports_json():
+    batch = synthetic_batch(300, PROTOCOL, seed=2)
+    model = IDM(FitContext(PROTOCOL, options={"fit_samples": 200, "max_evals": 40}))
+    model.fit(ArraySampleSet(batch), ArraySampleSet(batch))
+    pred = model.predict(ArraySampleSet(batch).gather(np.arange(20))).validate(n=20, steps=PROTOCOL.fut_len)
+    assert pred.mu.shape == (20, 1, PROTOCOL.fut_len, 2)
+    report = json.loads(json.dumps(model.report()))
+    assert set(report["params"]) == {"v0", "T", "s0", "a", "b", "lat_tau"}
+    assert 0 < report["fit"]["leader_fraction"] < 1
