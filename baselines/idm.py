@@ -172,6 +172,8 @@ def fit_lat_tau(vx, c0, fut_x, fut_mask, dt: float) -> tuple[float, float]:
 
 PROFILE_DEFAULTS = {"quick": {"fit_samples": 5000, "max_evals": 400},
                     "paper": {"fit_samples": 20000, "max_evals": 800}}
+# no training loop to converge: under the converge profile it is fitted as under paper
+PROFILE_DEFAULTS["converge"] = PROFILE_DEFAULTS["paper"]
 OPTION_TYPES = {"fit_samples": int, "max_evals": int}
 
 

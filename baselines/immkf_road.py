@@ -316,6 +316,8 @@ def lane_keeping_forecast(offset: np.ndarray, vx: np.ndarray, tau: float, dt: fl
 
 PROFILE_DEFAULTS = {"quick": {"fit_samples": 600, "max_evals": 150},
                     "paper": {"fit_samples": 4000, "max_evals": 600}}
+# no training loop to converge: under the converge profile it is fitted as under paper
+PROFILE_DEFAULTS["converge"] = PROFILE_DEFAULTS["paper"]
 OPTION_TYPES = {"fit_samples": int, "max_evals": int, "fit_objective": str}
 FIT_OBJECTIVES = ("combined", "mixture")
 

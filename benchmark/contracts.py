@@ -232,6 +232,11 @@ class Predictor(ABC):
     @abstractmethod
     def set_state(self, state: dict) -> None: ...
 
+    def training_report(self) -> dict | None:
+        """How the last `fit` went (steps, epochs, wall seconds, validation curve, stopping reason),
+        stored in the result JSON as `training`; None for models without a training loop."""
+        return None
+
     def report(self) -> dict:
         """What the fit found, JSON-able (e.g. fitted parameters); stored in the result as
         "model_report". Empty by default."""

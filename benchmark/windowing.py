@@ -701,7 +701,14 @@ class WindowedSplit(SampleSet):
 
 
 def split_sets(tracks: TrackArrays, index: SampleIndex, protocol: Protocol) -> dict:
-    """{'train' | 'val' | 'test': WindowedSplit}."""
+    """{'train' | 'val' | 'test': WindowedSplit}; the train split keeps every
+    `protocol.train_stride`-th window (frame % train_stride == 0). The splits share one lane-centre
+    table."""
     lanes = lane_centres(tracks)
-    return {name: WindowedSplit(tracks, index, np.flatnonzero(index.split == code), protocol, lanes=lanes)
-            for code, name in enumerate(SPLITS)}
+    sets = {}
+    for code, name in enumerate(SPLITS):
+        positions = np.flatnonzero(index.split == code)
+        if name == "train" and protocol.train_stride > 1:
+            positions = positions[tracks.frame[index.row[positions]] % protocol.train_stride == 0]
+        sets[name] = WindowedSplit(tracks, index, positions, protocol, lanes=lanes)
+    return sets
