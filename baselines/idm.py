@@ -18,9 +18,13 @@ spring from the last history interval's lateral speed toward the nearest known l
 (`Batch.lane_centres`; the ego's position at t where none is known), with time constant
 ``lat_tau``.
 
-Fitting. v0, T, s0, a, b by L-BFGS-B (log coordinates, bounded; finite differences) minimising the
+Fitting. v0, T, s0, a, b by L-BFGS-B (log coordinates, bounded to physical ranges, BOUNDS;
+finite differences) minimising the
 mean squared longitudinal error over the observed future steps of a seeded training subsample;
-``lat_tau`` by a bounded scalar search of the mean squared lateral error. Spread: per future step
+``lat_tau`` by a bounded scalar search of the mean squared lateral error. The rule for samples
+without a visible leader (option ``no_leader``: "idm" free road, or "cv" constant velocity, since the
+leader may be just beyond the grid) is, unless given, the one of the two fits with the lower mean
+squared longitudinal error on the validation split. Spread: per future step
 the standard deviations and correlation of the training residuals about the forecast (moments about
 zero, as `cv`), so the NLL is a real one.
 """
@@ -60,7 +64,9 @@ class IDMParams:
 
 
 IDM_FIELDS = ("v0", "T", "s0", "a", "b")
-BOUNDS = {"v0": (1.0, 60.0), "T": (0.05, 5.0), "s0": (0.1, 30.0), "a": (0.05, 6.0), "b": (0.05, 10.0)}
+# Physical ranges. Unbounded, the fit on the CommonRoad US-101 scenes ran T and s0 to ~0 (no
+# interaction at all) and did worse on held-out vehicles than with these bounds.
+BOUNDS = {"v0": (5.0, 45.0), "T": (0.5, 3.0), "s0": (3.0, 15.0), "a": (0.3, 3.0), "b": (0.5, 5.0)}
 LAT_TAU_BOUNDS = (0.2, 30.0)
 
 
@@ -101,8 +107,11 @@ def idm_acceleration(v, gap, dv, has_leader, p: IDMParams):
     return np.maximum(p.a * (free - interaction), -MAX_BRAKE_MS2)
 
 
-def idm_rollout(v0, has_leader, gap0, leader_speed, p: IDMParams, dt: float, steps: int) -> np.ndarray:
-    """(B, T) ego longitudinal positions at the window steps from y = 0, speed v0 (B,) at t."""
+def idm_rollout(v0, has_leader, gap0, leader_speed, p: IDMParams, dt: float, steps: int,
+                no_leader: str = "idm") -> np.ndarray:
+    """(B, T) ego longitudinal positions at the window steps from y = 0, speed v0 (B,) at t.
+
+    no_leader: "idm" (free-road IDM) or "cv" (constant velocity) for samples without a leader."""
     h = dt / SUBSTEPS
     v = np.asarray(v0, dtype=np.float64).copy()
     y = np.zeros_like(v)
@@ -112,6 +121,8 @@ def idm_rollout(v0, has_leader, gap0, leader_speed, p: IDMParams, dt: float, ste
     for step in range(steps):
         for _ in range(SUBSTEPS):
             acc = idm_acceleration(v, leader - y, v - vl, has_leader, p)
+            if no_leader == "cv":
+                acc = np.where(has_leader, acc, 0.0)
             v_new = np.maximum(v + acc * h, 0.0)
             y = y + 0.5 * (v + v_new) * h
             v = v_new
@@ -120,10 +131,11 @@ def idm_rollout(v0, has_leader, gap0, leader_speed, p: IDMParams, dt: float, ste
     return out
 
 
-def predict_mean(hist, has, gap, speed, lane_centres, p: IDMParams, dt: float, steps: int) -> np.ndarray:
+def predict_mean(hist, has, gap, speed, lane_centres, p: IDMParams, dt: float, steps: int,
+                 no_leader: str = "idm") -> np.ndarray:
     """(B, T, 2) mean future positions relative to the ego at t."""
     vx, vy = ego_speeds(hist, dt)
-    lon = idm_rollout(vy, has, gap, speed, p, dt, steps)
+    lon = idm_rollout(vy, has, gap, speed, p, dt, steps, no_leader)
     c0 = lane_targets(lane_centres, len(hist))[:, 0]
     lat = lane_keeping_forecast(c0, vx, p.lat_tau, dt, steps)
     return np.stack([lat, lon], -1)
@@ -140,12 +152,12 @@ def _from_vector(theta, base: IDMParams) -> IDMParams:
 
 
 def fit_idm(v_ego, has, gap, speed, fut_y, fut_mask, dt: float, start: IDMParams = IDMParams(),
-            max_evals: int = 400) -> tuple[IDMParams, float]:
+            max_evals: int = 400, no_leader: str = "idm") -> tuple[IDMParams, float]:
     """IDM parameters minimising the mean squared longitudinal error; (params, mse m^2)."""
     steps = fut_y.shape[1]
 
     def loss(theta):
-        pred = idm_rollout(v_ego, has, gap, speed, _from_vector(theta, start), dt, steps)
+        pred = idm_rollout(v_ego, has, gap, speed, _from_vector(theta, start), dt, steps, no_leader)
         value = float(((pred - fut_y) ** 2)[fut_mask].mean())
         return value if np.isfinite(value) else 1e9
 
@@ -174,7 +186,8 @@ PROFILE_DEFAULTS = {"quick": {"fit_samples": 5000, "max_evals": 400},
                     "paper": {"fit_samples": 20000, "max_evals": 800}}
 # no training loop to converge: under the converge profile it is fitted as under paper
 PROFILE_DEFAULTS["converge"] = PROFILE_DEFAULTS["paper"]
-OPTION_TYPES = {"fit_samples": int, "max_evals": int}
+OPTION_TYPES = {"fit_samples": int, "max_evals": int, "no_leader": str}
+NO_LEADER_RULES = ("idm", "cv")
 
 
 class IDM(Predictor):
@@ -187,7 +200,12 @@ class IDM(Predictor):
 
     def __init__(self, context: FitContext):
         super().__init__(context)
-        self.settings = parse_options(self.name, context.options, context.profile, OPTION_TYPES, PROFILE_DEFAULTS)
+        self.settings = parse_options(self.name, context.options, context.profile, OPTION_TYPES,
+                                      {k: dict(v, no_leader="") for k, v in PROFILE_DEFAULTS.items()})
+        if self.settings["no_leader"] not in ("",) + NO_LEADER_RULES:
+            raise BenchError(f"{self.name}: option no_leader={self.settings['no_leader']}: expected one of "
+                             f"{', '.join(NO_LEADER_RULES)}")
+        self.no_leader = "idm"
         self.params: IDMParams | None = None
         self.sigma = None
         self.rho = None
@@ -208,14 +226,30 @@ class IDM(Predictor):
         hist, has, gap, speed, lanes = self.inputs(batch)
         vx, vy = ego_speeds(hist, self.dt)
         fut = np.asarray(batch.fut, dtype=np.float64)
-        params, lon_mse = fit_idm(vy, has, gap, speed, fut[..., 1], batch.fut_mask, self.dt,
-                                  max_evals=self.settings["max_evals"])
+        # the no-leader rule ("idm": free road; "cv": constant velocity, the leader being possibly
+        # just beyond the grid) is chosen on the validation split unless given as an option
+        choices = [self.settings["no_leader"]] if self.settings["no_leader"] else list(NO_LEADER_RULES)
+        check = subsample(val, self.settings["fit_samples"], self.context.seed, self.name) if len(val) else batch
+        v_has, v_gap, v_speed = same_lane_leader(check, self.context.protocol)
+        v_vy = ego_speeds(check.hist, self.dt)[1]
+        v_fut = np.asarray(check.fut[..., 1], dtype=np.float64)
+        fits = {}
+        for rule in choices:
+            params, lon_mse = fit_idm(vy, has, gap, speed, fut[..., 1], batch.fut_mask, self.dt,
+                                      max_evals=self.settings["max_evals"], no_leader=rule)
+            pred = idm_rollout(v_vy, v_has, v_gap, v_speed, params, self.dt, v_fut.shape[1], rule)
+            fits[rule] = (params, lon_mse, float(((pred - v_fut) ** 2)[check.fut_mask].mean()))
+        self.no_leader = min(fits, key=lambda rule: fits[rule][2])
+        params, lon_mse, _ = fits[self.no_leader]
         c0 = lane_targets(lanes, len(batch))[:, 0]
         lat_tau, lat_mse = fit_lat_tau(vx, c0, fut[..., 0], batch.fut_mask, self.dt)
         self.params = replace(params, lat_tau=lat_tau)
         self._fit_spread(train)
         self.fit_report = {"train_samples": len(batch), "leader_fraction": float(has.mean()),
-                           "train_lon_mse": lon_mse, "train_lat_mse": lat_mse}
+                           "train_lon_mse": lon_mse, "train_lat_mse": lat_mse, "no_leader": self.no_leader,
+                           "check_split": "val" if len(val) else "train",
+                           "check_lon_mse": {rule: fit[2] for rule, fit in fits.items()},
+                           "params_by_rule": {rule: fit[0].to_dict() for rule, fit in fits.items()}}
         return self
 
     def _fit_spread(self, train: SampleSet) -> None:
@@ -233,7 +267,8 @@ class IDM(Predictor):
         self.rho = np.clip(cross / count / (self.sigma[:, 0] * self.sigma[:, 1]), -0.99, 0.99)
 
     def mean(self, batch: Batch) -> np.ndarray:
-        return predict_mean(*self.inputs(batch), self.params, self.dt, self.context.protocol.fut_len)
+        return predict_mean(*self.inputs(batch), self.params, self.dt, self.context.protocol.fut_len,
+                            self.no_leader)
 
     def predict(self, batch: Batch) -> Prediction:
         if self.params is None:
@@ -247,20 +282,20 @@ class IDM(Predictor):
     def report(self) -> dict:
         if self.params is None:
             return {}
-        return {"params": self.params.to_dict(), "delta": 4, "fit": dict(self.fit_report),
+        return {"params": self.params.to_dict(), "delta": 4, "no_leader": self.no_leader, "fit": dict(self.fit_report),
                 "sigma_m": self.sigma.tolist(), "rho": self.rho.tolist()}
 
     def get_state(self) -> dict:
         if self.params is None:
             raise BenchError(f"{self.name}: nothing to save before fit")
         return {"params": self.params.to_dict(), "sigma": self.sigma, "rho": self.rho, "dt": self.dt,
-                "fit_report": dict(self.fit_report)}
+                "no_leader": self.no_leader, "fit_report": dict(self.fit_report)}
 
     def set_state(self, state: dict) -> None:
         if not np.isclose(state["dt"], self.dt):
             raise BenchError(f"{self.name}: saved for dt = {state['dt']} s, protocol has dt = {self.dt} s")
         self.params = IDMParams(**state["params"])
-        self.sigma, self.rho = state["sigma"], state["rho"]
+        self.sigma, self.rho, self.no_leader = state["sigma"], state["rho"], state["no_leader"]
         self.fit_report = dict(state["fit_report"])
 
 

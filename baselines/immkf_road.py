@@ -43,9 +43,9 @@ import numpy as np
 from scipy.optimize import minimize
 
 from baselines.immkf import (
+    LOG_2PI,
     POSITION,
     STATE_DIM,
-    LOG_2PI,
     combined_forecast,
     gaussian_log_density,
     imm_mix,

@@ -240,7 +240,8 @@ def simulate(params: RoadParams, n: int, seed: int, H=16, T=25):
             u = np.random.default_rng(seed + step).random(n)
             mode = (np.cumsum(system.M[mode], 1) < u[:, None]).sum(1)
             noise = np.einsum("nij,nj->ni", np.stack(chol)[mode], rng.normal(size=(n, 6)))
-            x = np.einsum("nij,nj->ni", system.F[mode], x) + system.G[mode] * targets[np.arange(n), mode][:, None] + noise
+            affine = system.G[mode] * targets[np.arange(n), mode][:, None]
+            x = np.einsum("nij,nj->ni", system.F[mode], x) + affine + noise
         z[:, step] = x[:, [0, 3]] + rng.normal(size=(n, 2)) * params.meas_std
     ref = z[:, H - 1].copy()
     z -= ref[:, None]
