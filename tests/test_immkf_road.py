@@ -252,13 +252,13 @@ def test_fitting_recovers_the_parameters_of_simulated_data():
     truth = RoadParams(meas_std=(0.1, 0.2), lat_accel_std=(0.15, 0.3, 0.3), lon_accel_std=0.8,
                        lon_accel_step_std=0.3, keep_tau=0.8, change_tau=1.5, accel_tau=2.0,
                        stay_prob=(0.999, 0.5, 0.5, 0.5, 0.5), init_probs=(1.0, 1e-9, 1e-9, 1e-9, 1e-9))
-    hist, fut, centres = simulate(truth, 250, seed=7, T=12)
+    hist, fut, centres = simulate(truth, 150, seed=7, T=10)
     mask = np.ones(fut.shape[:2], bool)
     start = RoadParams(init_probs=truth.init_probs)
-    fitted, _ = fit_params(hist, lane_targets(centres, len(hist)), fut, mask, DT, start=start, max_evals=300)
+    fitted, _ = fit_params(hist, lane_targets(centres, len(hist)), fut, mask, DT, start=start, max_evals=200)
     assert fitted.keep_tau == pytest.approx(truth.keep_tau, rel=0.25)
     assert fitted.lon_accel_std == pytest.approx(truth.lon_accel_std, rel=0.25)
-    assert fitted.meas_std[1] == pytest.approx(truth.meas_std[1], rel=0.5)
+    assert fitted.meas_std == pytest.approx(truth.meas_std, rel=0.2)
 
 
 def test_predictor_fits_reports_and_uses_lane_centres():
