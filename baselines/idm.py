@@ -31,7 +31,6 @@ zero, as `cv`), so the NLL is a real one.
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
@@ -297,26 +296,3 @@ class IDM(Predictor):
         self.params = IDMParams(**state["params"])
         self.sigma, self.rho, self.no_leader = state["sigma"], state["rho"], state["no_leader"]
         self.fit_report = dict(state["fit_report"])
-
-
-def idm_perf_figures(n_samples: int = 4000, seed: int = 0, repeats: int = 3) -> list[dict]:
-    """Prediction samples/s of the vectorised IDM rollout (leader search + 25-step forecast)."""
-    from benchmark.protocol import Protocol
-    from benchmark.testing import synthetic_batch
-
-    protocol = Protocol()
-    batch = synthetic_batch(n_samples, protocol, seed)
-
-    def run():
-        has, gap, speed = same_lane_leader(batch, protocol)
-        predict_mean(batch.hist, has, gap, speed, None, IDMParams(), protocol.dt, protocol.fut_len)
-
-    best = min(_timed(run) for _ in range(repeats))
-    return [{"name": f"idm prediction ({n_samples} samples, {protocol.fut_len} steps x {SUBSTEPS} substeps)",
-             "value": n_samples / best, "unit": "samples/s"}]
-
-
-def _timed(run) -> float:
-    start = time.perf_counter()
-    run()
-    return time.perf_counter() - start

@@ -36,7 +36,6 @@ training subsample, minimising the NLL of the training futures under the combine
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
@@ -420,26 +419,3 @@ def _lane_known(lane_centres, n) -> np.ndarray:
     if lane_centres is None or not lane_centres.shape[1]:
         return np.zeros(n, bool)
     return np.isfinite(lane_centres).any(1)
-
-
-# ----------------------------------------------------------------------------- perf
-
-def immkf_road_perf_figures(n_samples: int = 4000, seed: int = 0, repeats: int = 3) -> list[dict]:
-    """Prediction samples/s of the batched road IMM (filter + 25-step forecast) on synthetic batches."""
-    from benchmark.protocol import Protocol
-    from benchmark.testing import synthetic_batch
-
-    protocol = Protocol()
-    batch = synthetic_batch(n_samples, protocol, seed)
-    targets = lane_targets(None, n_samples)
-    params = RoadParams()
-    best = min(_timed(lambda: forecast(params, protocol.dt, batch.hist, targets, protocol.fut_len))
-               for _ in range(repeats))
-    return [{"name": f"immkf-road prediction ({n_samples} samples, 16 points, {protocol.fut_len} steps)",
-             "value": n_samples / best, "unit": "samples/s"}]
-
-
-def _timed(run) -> float:
-    start = time.perf_counter()
-    run()
-    return time.perf_counter() - start

@@ -1,7 +1,8 @@
 """The baselines' figures for `bench perf` (entry points `immkf` and `neural` of `bench.perf`).
 
 immkf: the batched IMM filter against a per-sample filterpy `IMMEstimator` loop (the filterpy
-oracle is here too; tests/test_immkf.py builds its own, independent one).
+oracle is here too; tests/test_immkf.py builds its own, independent one), and the prediction
+rates of immkf, immkf-road and idm on one synthetic batch.
 neural: S-LSTM, CS-LSTM and CS-LSTM(M) training and inference samples/s on the same synthetic
 batches; for each, the prefetched training loop on real batches of a generated dataset (share of
 the step spent waiting for data, gather rate alone); CS-LSTM's end-to-end training rate against the
@@ -91,9 +92,39 @@ def _timed(run) -> float:
     return time.perf_counter() - start
 
 
+def physics_prediction_figures(n_samples: int = 4000, seed: int = 0, repeats: int = 3) -> list[Figure]:
+    """Prediction samples/s (filter or rollout plus the 25-step forecast) of immkf, immkf-road and idm.
+
+    All three predict the same synthetic batch (benchmark.testing.synthetic_batch, 30 % of grid
+    cells occupied) with default parameters, best of `repeats`; no fitting is timed.
+    """
+    from baselines.idm import IDMParams, predict_mean, same_lane_leader
+    from baselines.immkf import imm_forecast
+    from baselines.immkf_road import RoadParams, forecast, lane_targets
+    from benchmark.protocol import Protocol
+    from benchmark.testing import synthetic_batch
+
+    protocol = Protocol()
+    batch = synthetic_batch(n_samples, protocol, seed)
+    hist, steps = batch.hist.astype(np.float64), protocol.fut_len
+    centres = np.tile(np.array([-3.7, 0.0, 3.7]), (n_samples, 1))
+    system = build_system(IMMParams(), protocol.dt)
+
+    def idm():
+        has, gap, speed = same_lane_leader(batch, protocol)
+        predict_mean(hist, has, gap, speed, centres, IDMParams(), protocol.dt, steps)
+
+    runs = {"immkf": lambda: imm_forecast(imm_filter(hist, system), system, steps),
+            "immkf-road": lambda: forecast(RoadParams(), protocol.dt, hist, lane_targets(centres, n_samples), steps),
+            "idm": idm}
+    return [Figure(f"{name} prediction ({n_samples} samples, 16 history points, {steps}-step forecast)",
+                   n_samples / min(_timed(run) for _ in range(repeats)), "samples/s")
+            for name, run in runs.items()]
+
+
 def immkf_perf(settings: PerfSettings) -> list[Figure]:
-    """The `immkf` group."""
-    return immkf_perf_figures(seed=settings.seed)
+    """The `immkf` group: the batched filter against filterpy, then the physics baselines' prediction rates."""
+    return immkf_perf_figures(seed=settings.seed) + physics_prediction_figures(seed=settings.seed)
 
 
 # ----------------------------------------------------------------------------- neural baselines

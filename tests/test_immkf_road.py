@@ -273,3 +273,11 @@ def test_predictor_fits_reports_and_uses_lane_centres():
     assert report["fit"]["lane_known_fraction"] == 1.0
     import json
     json.dumps(report)
+
+
+def test_perf_figures_give_prediction_rates_beside_the_immkf():
+    from baselines.perf import physics_prediction_figures
+
+    figures = physics_prediction_figures(n_samples=64, repeats=1)
+    assert [f.name.split()[0] for f in figures] == ["immkf", "immkf-road", "idm"]
+    assert all(f.unit == "samples/s" and f.value > 0 for f in figures)
