@@ -107,7 +107,7 @@ def baseline_perf_figures(n_samples: int = 1024, seed: int = 0, **kwargs) -> lis
     return neural_perf_figures([SLSTM, CSLSTM, CSLSTMManeuver], n_samples=n_samples, seed=seed, **kwargs)
 
 
-def neural_perf(settings: PerfSettings, n_batches: int = 60) -> list[Figure]:
+def neural_perf(settings: PerfSettings, n_batches: int = 30) -> list[Figure]:
     """The `neural` group: synthetic-batch rates, then the prefetched pipeline on generated data."""
     from baselines.cslstm import CSLSTM, CSLSTMManeuver
     from baselines.slstm import SLSTM

@@ -32,7 +32,7 @@ def bat_perf_figures(n_samples: int = 1024, seed: int = 0, **kwargs) -> list[Fig
     return compared + theirs
 
 
-def bat_perf(settings: PerfSettings, n_batches: int = 30) -> list[Figure]:
+def bat_perf(settings: PerfSettings, n_batches: int = 20) -> list[Figure]:
     """The `bat` group."""
     figures = bat_perf_figures(seed=settings.seed, device=settings.device)
     data, label = generated_split(seed=settings.seed)
