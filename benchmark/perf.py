@@ -168,14 +168,16 @@ def core_figures(rows: int = 1_000_000, seed: int = 0) -> list[Figure]:
     peak_before = _peak_mib()
     rss_before = (_status_kib("VmRSS") or 0) / 1024
     reset = _reset_peak()
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     tracks, index = build_index(data, protocol)
-    seconds = time.perf_counter() - start
+    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
     build_peak = _peak_mib()
     n = len(tracks.frame)
     del data
     figs = [Figure(f"index build ({n:,} raw rows -> {len(index.row):,} samples)", n / seconds, "raw rows/s"),
             Figure(f"index build time for {n:,} raw rows", seconds, "s"),
+            Figure(f"index build CPU time for {n:,} raw rows (this process, all threads; on a shared machine "
+                   "closer to the idle wall time)", cpu_seconds, "s"),
             Figure("index bytes kept per raw row (track arrays + sample index)", kept_bytes(tracks, index) / n,
                    "B/row")]
     if reset:

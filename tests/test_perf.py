@@ -15,7 +15,8 @@ def test_core_perf_prints_every_core_figure_as_json(capsys):
     assert main(["perf", "--json", "--only", "core", "--rows", "20000"]) == 0
     figs = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     names = [f["name"] for f in figs]
-    for part in ("index build (", "index build time", "bytes kept per raw row", "batch gathering",
+    for part in ("index build (", "index build time", "index build CPU time", "bytes kept per raw row",
+                 "batch gathering",
                  "peak resident memory of this process"):
         assert sum(part in name for name in names) == 1, part
     assert all(f["value"] > 0 and f["unit"] and math.isfinite(f["value"]) for f in figs)
