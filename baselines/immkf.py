@@ -483,7 +483,9 @@ class IMMKF(Predictor):
     """CV + CA interacting-multiple-model Kalman filter over the ego history (see module doc)."""
 
     name = "immkf"
+    in_default_run = True
     description = "IMM Kalman filter (CV + CA), noise and switching fitted on the training split"
+    tiny_options = {"fit_samples": "100", "max_evals": "40"}     # a short search for contract checks
 
     def __init__(self, context: FitContext):
         super().__init__(context)

@@ -208,8 +208,12 @@ class Predictor(ABC):
 
     name: str = "?"
     description: str = ""
+    # part of every result's configuration key: bump it when a change to the model moves its numbers
+    version: str = "1"
     # options that make the model small and fast enough for the registry-driven test
     tiny_options: dict = {}
+    # True: trained by a plain `bench run` (no --models); ablations and variants leave it False
+    in_default_run: bool = False
 
     def __init__(self, context: FitContext):
         self.context = context
@@ -241,11 +245,10 @@ class Predictor(ABC):
         return []
 
     def save(self, path: Path) -> None:
-        path = Path(path)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        with open(tmp, "wb") as fh:
+        from benchmark.files import atomic_write
+
+        with atomic_write(path) as fh:
             pickle.dump({"model": self.name, "state": self.get_state()}, fh)
-        tmp.replace(path)
 
     def load(self, path: Path) -> Predictor:
         with open(path, "rb") as fh:
