@@ -15,7 +15,7 @@ CORE = sorted((ROOT / "benchmark").rglob("*.py"))
 MODEL_MODULE = re.compile(r"^(baselines|bat)(\.[A-Za-z_]\w*)*$")
 # Being moved out of the core on other branches (perf figures by entry point, BAT's suites and
 # figures in bat/); the marks go once those land.
-BEING_FIXED = {"benchmark/perf.py", "benchmark/reproduce.py", "benchmark/plots.py"}
+BEING_FIXED = {"benchmark/reproduce.py", "benchmark/plots.py"}
 
 
 def package_sources():
