@@ -41,7 +41,9 @@ def cmd_run(args):
     cfg = RunConfig(models=models, dataset=args.dataset, data_dir=args.data_dir, protocol=args.protocol,
                     sets=parse_sets(args.set), seed=args.seed, profile=args.profile, device=args.device,
                     out=Path(args.out), rebuild_cache=args.rebuild_cache, progress=not args.no_progress,
-                    train_fraction=args.train_fraction, n_boot=args.bootstrap, force=args.force)
+                    train_fraction=args.train_fraction, n_boot=args.bootstrap, force=args.force,
+                    train_dataset=args.train_dataset, train_data_dir=args.train_data_dir,
+                    train_sets=parse_sets(args.train_set))
     results = run(cfg)
     print(render_group(results, "md"))
     if cfg.profile == "quick":
@@ -232,9 +234,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--models", help="comma-separated model names (default: every registered model)")
     r.add_argument("--dataset", default=DEFAULT_DATASET)
     r.add_argument("--data-dir")
+    r.add_argument("--train-dataset", help="fit the models on this dataset's train / val splits and score them "
+                   "on --dataset's test split (default: --dataset)")
+    r.add_argument("--train-data-dir")
+    r.add_argument("--train-set", action="append", metavar="KEY=VALUE",
+                   help="dataset option of --train-dataset (repeatable)")
     r.add_argument("--protocol", default="deo2018")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="protocol field, dataset option, or MODEL.option (repeatable)")
+                   help="protocol field, dataset option (of --dataset), or MODEL.option (repeatable)")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--profile", choices=("quick", "paper"), default="quick")
     r.add_argument("--device", default="cpu")

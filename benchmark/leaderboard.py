@@ -45,7 +45,7 @@ def group_results(results: list[dict]) -> dict:
     groups = defaultdict(list)
     for r in results:
         groups[(r["dataset"], r["protocol"]["name"], r["profile"])].append(r)
-    return {k: sorted(v, key=lambda r: (r["model"], r.get("variant", ""), r["seed"]))
+    return {k: sorted(v, key=lambda r: (r["model"], r.get("variant", ""), r.get("train_dataset") or "", r["seed"]))
             for k, v in sorted(groups.items())}
 
 
@@ -106,8 +106,12 @@ def horizon_headers(results):
 
 
 def label(result) -> str:
-    """Row label: the model name, plus its variant (options, training fraction) if any."""
-    variant = result.get("variant", "")
+    """Row label: the model name, plus its variant (options, training fraction) and, for a model
+    trained on another dataset, "trained on A"."""
+    parts = [result.get("variant", "")]
+    if result.get("train_dataset"):
+        parts.append(f"trained on {result['train_dataset']}")
+    variant = ", ".join(p for p in parts if p)
     return f"{result['model']} [{variant}]" if variant else result["model"]
 
 
@@ -215,4 +219,6 @@ def write_leaderboards(results: list[dict], out_dir: Path) -> list[Path]:
                 text = f"# {key[0]} — {key[1]} — profile {key[2]}\n\n" + text
             path.write_text(text)
             written.append(path)
-    return written
+    from benchmark.transfer import write_transfer_tables
+
+    return written + write_transfer_tables(results, out_dir)

@@ -57,6 +57,10 @@ def safe_name(text: str, limit: int = 40) -> str:
 def result_path(out_dir: Path, result: dict) -> Path:
     variant = result.get("variant", "")
     tag = f"__{safe_name(variant)}" if variant else ""
+    train = result.get("train_dataset")
+    if train:                    # trained on another dataset (or the same one with other data)
+        same = train == result["dataset"]
+        tag += f"__trained-on-{safe_name(train)}" + (f"-{result['train_data_fingerprint'][:8]}" if same else "")
     name = (f"{result['dataset']}__{result['model']}{tag}__{safe_name(result['protocol']['name'])}"
             f"__{result['profile']}__seed{result['seed']}.json")
     return Path(out_dir) / name

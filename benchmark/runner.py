@@ -1,4 +1,5 @@
-"""Train and evaluate registered models on one dataset under one protocol.
+"""Train and evaluate registered models on one dataset under one protocol, or train on one
+dataset and score on another (`RunConfig.train_dataset`; see benchmark.transfer).
 
 Each finished model's result is written at once (atomically), so an interrupted run keeps what it
 had finished; a rerun with the same configuration reuses those results unless `force`.
@@ -44,6 +45,10 @@ class RunConfig:
     train_fraction: float = 1.0
     n_boot: int = 200
     force: bool = False
+    # train on another dataset (its train / val splits), score on `dataset`'s test split
+    train_dataset: str | None = None
+    train_data_dir: str | None = None
+    train_sets: dict = field(default_factory=dict)      # dataset options of train_dataset
 
 
 def sort_overrides(sets: dict, models: list, adapter, protocol):
@@ -105,36 +110,109 @@ def check_usable(tracks, index, meta, protocol, adapter):
         print(f"bench: warning: {source}: {what}; it adds no sample", file=sys.stderr)
 
 
-def prepare(cfg: RunConfig):
-    """(protocol, adapter, dataset options, per-model options, splits, cache meta)."""
-    adapter = registry.dataset(cfg.dataset)
+def available_adapter(name: str):
+    adapter = registry.dataset(name)
     if not adapter.available:
-        raise BenchError(f"dataset '{cfg.dataset}' is not available: {adapter.unavailable_reason}")
-    base = registry.protocol(cfg.protocol)
-    proto_sets, data_options, model_options = sort_overrides(cfg.sets, cfg.models, adapter, base)
-    protocol = with_overrides(base, proto_sets)
-    tracks, index, meta = load_or_build(adapter, cfg.data_dir, data_options, protocol,
+        raise BenchError(f"dataset '{name}' is not available: {adapter.unavailable_reason}")
+    return adapter
+
+
+def load_splits(name, adapter, data_dir, options, protocol, cfg):
+    """(splits, cache meta) of one dataset under `protocol`; every split must have samples."""
+    tracks, index, meta = load_or_build(adapter, data_dir, options, protocol,
                                         rebuild=cfg.rebuild_cache, progress=cfg.progress)
     check_usable(tracks, index, meta, protocol, adapter)
     splits = split_sets(tracks, index, protocol)
-    for name, split in splits.items():
+    for split_name, split in splits.items():
         if len(split) == 0:
-            raise BenchError(f"dataset '{cfg.dataset}': the {name} split has no samples under {protocol.name}")
+            raise BenchError(f"dataset '{name}': the {split_name} split has no samples under {protocol.name}")
+    return splits, meta
+
+
+def prepare(cfg: RunConfig):
+    """(protocol, adapter, dataset options, per-model options, splits, cache meta)."""
+    adapter = available_adapter(cfg.dataset)
+    base = registry.protocol(cfg.protocol)
+    proto_sets, data_options, model_options = sort_overrides(cfg.sets, cfg.models, adapter, base)
+    protocol = with_overrides(base, proto_sets)
+    splits, meta = load_splits(cfg.dataset, adapter, cfg.data_dir, data_options, protocol, cfg)
     return protocol, adapter, data_options, model_options, splits, meta
+
+
+@dataclass
+class Prepared:
+    """What `run` needs: the protocol, per-model options and, for training and for testing, the
+    splits, the cache meta and the dataset options (the same objects when not a transfer run)."""
+
+    protocol: object
+    model_options: dict
+    train_splits: dict
+    train_meta: dict
+    train_options: dict
+    splits: dict
+    meta: dict
+    options: dict
+    transfer: bool
+
+
+def train_dataset_options(sets: dict, adapter, name: str) -> dict:
+    """--train-set pairs: dataset options of the training dataset only."""
+    valid = tuple(getattr(adapter, "option_names", ()))
+    for key in sets:
+        if key not in valid:
+            raise BenchError(f"--train-set {key}: not a {name} option (valid: {', '.join(valid) or 'none'}); "
+                             "protocol fields and model options go to --set and apply to both datasets")
+    return dict(sets)
+
+
+def prepare_run(cfg: RunConfig) -> Prepared:
+    """Prepared for a plain run, or for a transfer run after checking that the pair is bridgeable
+    (before any data is read or simulated)."""
+    if cfg.train_dataset is None:
+        if cfg.train_data_dir is not None or cfg.train_sets:
+            raise BenchError("--train-data-dir / --train-set need --train-dataset")
+        protocol, _, options, model_options, splits, meta = prepare(cfg)
+        return Prepared(protocol, model_options, splits, meta, options, splits, meta, options, False)
+    from benchmark.transfer import check_bridgeable
+
+    test_adapter, train_adapter = available_adapter(cfg.dataset), available_adapter(cfg.train_dataset)
+    base = registry.protocol(cfg.protocol)
+    proto_sets, options, model_options = sort_overrides(cfg.sets, cfg.models, test_adapter, base)
+    train_options = train_dataset_options(cfg.train_sets, train_adapter, cfg.train_dataset)
+    protocol = with_overrides(base, proto_sets)
+    check_bridgeable(protocol, (cfg.train_dataset, train_adapter, cfg.train_data_dir, train_options),
+                     (cfg.dataset, test_adapter, cfg.data_dir, options))
+    train_splits, train_meta = load_splits(cfg.train_dataset, train_adapter, cfg.train_data_dir, train_options,
+                                           protocol, cfg)
+    splits, meta = load_splits(cfg.dataset, test_adapter, cfg.data_dir, options, protocol, cfg)
+    same = cfg.train_dataset == cfg.dataset and train_meta["fingerprint"] == meta["fingerprint"]
+    if same:
+        print(f"note: the training and test data are the same ({cfg.dataset}, fingerprint {meta['fingerprint']}): "
+              "a plain run")
+    return Prepared(protocol, model_options, train_splits, train_meta, train_options, splits, meta, options,
+                    not same)
 
 
 def run(cfg: RunConfig) -> list[dict]:
     """Fit and score every model of `cfg`; return the result dicts (also written under cfg.out)."""
     for name in cfg.models:
         registry.model(name)                      # fail on a bad name before any work
-    protocol, adapter, data_options, model_options, splits, meta = prepare(cfg)
+    prep = prepare_run(cfg)
+    protocol = prep.protocol
     results = []
     for name in cfg.models:
-        key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, meta["fingerprint"],
-                         model_options[name], cfg.train_fraction)
+        options = prep.model_options[name]
+        # the training side's key names the checkpoint directory: a model trained on A is trained
+        # once, whether it is then scored on A or on another dataset
+        train_key = config_key(name, cfg.train_dataset if prep.transfer else cfg.dataset, protocol.to_dict(),
+                               cfg.profile, cfg.seed, prep.train_meta["fingerprint"], options, cfg.train_fraction)
+        key = train_key
         draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(),
-                 "profile": cfg.profile, "seed": cfg.seed,
-                 "variant": variant_label(model_options[name], cfg.train_fraction)}
+                 "profile": cfg.profile, "seed": cfg.seed, "variant": variant_label(options, cfg.train_fraction)}
+        if prep.transfer:
+            key = config_key(name, [cfg.train_dataset, cfg.dataset], protocol.to_dict(), cfg.profile, cfg.seed,
+                             [prep.train_meta["fingerprint"], prep.meta["fingerprint"]], options, cfg.train_fraction)
+            draft |= {"train_dataset": cfg.train_dataset, "train_data_fingerprint": prep.train_meta["fingerprint"]}
         path = result_path(cfg.out, draft)
         if path.exists() and not cfg.force:
             old = json.loads(path.read_text())
@@ -142,7 +220,7 @@ def run(cfg: RunConfig) -> list[dict]:
                 print(f"{name}: reusing {path} (same configuration; --force to redo)")
                 results.append(old)
                 continue
-        results.append(run_model(cfg, name, protocol, model_options[name], splits, meta, key, path))
+        results.append(run_model(cfg, name, prep, key, train_key, path))
     return results
 
 
@@ -158,9 +236,10 @@ def with_row_features(predictor, splits: dict, protocol, meta: dict, cfg) -> dic
     return {name: split.with_row_features(features) for name, split in splits.items()}
 
 
-def run_model(cfg, name, protocol, options, splits, meta, key, path) -> dict:
+def run_model(cfg, name, prep: Prepared, key, train_key, path) -> dict:
     cls = registry.model(name)
-    workdir = cache_root() / "checkpoints" / f"{name}-{key}"
+    protocol, options = prep.protocol, prep.model_options[name]
+    workdir = cache_root() / "checkpoints" / f"{name}-{train_key}"
     if cfg.force and workdir.exists():          # --force redoes the training too, not only the scoring
         shutil.rmtree(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -168,10 +247,11 @@ def run_model(cfg, name, protocol, options, splits, meta, key, path) -> dict:
     ctx = FitContext(protocol=protocol, profile=cfg.profile, device=cfg.device, seed=cfg.seed,
                      workdir=workdir, progress=cfg.progress, train_fraction=1.0, options=options)
     predictor = cls(ctx)
-    splits = with_row_features(predictor, splits, protocol, meta, cfg)
-    train = random_fraction(splits["train"], cfg.train_fraction, cfg.seed)
+    train_splits = with_row_features(predictor, prep.train_splits, protocol, prep.train_meta, cfg)
+    splits = with_row_features(predictor, prep.splits, protocol, prep.meta, cfg) if prep.transfer else train_splits
+    train = random_fraction(train_splits["train"], cfg.train_fraction, cfg.seed)
     start = time.perf_counter()
-    predictor.fit(train, splits["val"])
+    predictor.fit(train, train_splits["val"])
     train_seconds = time.perf_counter() - start
     writer = PredictionWriter(preds_dir(path), len(splits["test"]))
     try:
@@ -184,15 +264,20 @@ def run_model(cfg, name, protocol, options, splits, meta, key, path) -> dict:
         "kind": "bench-result", "schema": 1, "config_key": key,
         "model": name, "model_description": cls.description, "model_options": options,
         "variant": variant_label(options, cfg.train_fraction),
-        "dataset": cfg.dataset, "data_fingerprint": meta["fingerprint"], "data_dir": cfg.data_dir,
+        "dataset": cfg.dataset, "data_fingerprint": prep.meta["fingerprint"], "data_dir": cfg.data_dir,
         "protocol": protocol.to_dict(), "profile": cfg.profile, "seed": cfg.seed,
         "device": cfg.device, "train_fraction": cfg.train_fraction,
         "horizons_s": protocol.horizons_s,
-        "samples": {s: len(v) for s, v in splits.items()} | {"train_used": len(train)},
+        "samples": {"train": len(train_splits["train"]), "val": len(train_splits["val"]),
+                    "test": len(splits["test"]), "train_used": len(train)},
         "splits": summarise(scores, protocol, n_boot=cfg.n_boot, seed=cfg.seed),
         "train_seconds": round(train_seconds, 3), "eval_seconds": round(eval_seconds, 3),
         "provenance": provenance(),
         "predictions": preds_dir(path).name,
     }
+    if prep.transfer:       # fitted on train_dataset's train / val splits, scored on dataset's test split
+        result |= {"train_dataset": cfg.train_dataset, "train_data_fingerprint": prep.train_meta["fingerprint"],
+                   "train_data_dir": cfg.train_data_dir, "train_data_options": prep.train_options,
+                   "data_options": prep.options}
     write_json(path, result)
     return result

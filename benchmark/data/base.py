@@ -41,6 +41,16 @@ class DatasetAdapter(ABC):
     available: bool = True
     unavailable_reason: str = ""
     needs_data_dir: bool = True
+    # What a protocol may need of the canonical table, known without reading it (a cross-dataset
+    # run refuses unbridgeable pairs before loading): lane ids (False: none, e.g. a roundabout) and
+    # the frame rate in Hz (None: not fixed by the format; see frame_rate_hz).
+    has_lanes: bool = True
+    rate_hz: float | None = None
+
+    def frame_rate_hz(self, data_dir, options: dict) -> float | None:
+        """The frame rate of the canonical table `load` gives for these files, None if unknown
+        before loading. Default: the class's `rate_hz`."""
+        return self.rate_hz
 
     @abstractmethod
     def files(self, data_dir: Path, options: dict) -> list[Path]:

@@ -408,6 +408,22 @@ class CommonRoadAdapter(DatasetAdapter):
             raise BadInput(root, "no CommonRoad scenarios (*.xml) in this directory")
         return found
 
+    def frame_rate_hz(self, data_dir, options):
+        """1 / timeStepSize of the scenes' root elements (read from each file's first 4 KB), or
+        None if they differ or one does not state it (load then says which)."""
+        steps = set()
+        for path in self.files(data_dir, options):
+            try:
+                with open(path, "rb") as fh:
+                    head = fh.read(4096).decode("utf-8", "replace")
+            except OSError:
+                return None
+            found = re.search(r'<commonRoad\b[^>]*\btimeStepSize="([0-9.eE+-]+)"', head)
+            if found is None:
+                return None
+            steps.add(round(float(found.group(1)), 9))
+        return 1.0 / steps.pop() if len(steps) == 1 and min(steps) > 0 else None
+
     def load(self, data_dir, options, progress=True):
         from tqdm import tqdm
 

@@ -468,6 +468,7 @@ class NgsimMatAdapter(DatasetAdapter):
                    "splits and labels as given")
     version = "1"
     option_names = ("location",)
+    rate_hz = 10.0
 
     def files(self, data_dir, options):
         root = require_dir(data_dir)

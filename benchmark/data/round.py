@@ -127,6 +127,8 @@ class RoundAdapter(DatasetAdapter):
     description = "rounD roundabout drone data (NN_tracks.csv + metadata), motor vehicles, 10 Hz, no lanes"
     version = "1"
     option_names = ("recordings",)
+    rate_hz = 10.0                 # resampled
+    has_lanes = False
 
     def files(self, data_dir, options):
         return [p for group in recording_files(data_dir, options, "rounD") for p in group[1:]]
