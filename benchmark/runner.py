@@ -202,11 +202,7 @@ def run(cfg: RunConfig) -> list[dict]:
     results = []
     for name in cfg.models:
         options = prep.model_options[name]
-        # the training side's key names the checkpoint directory: a model trained on A is trained
-        # once, whether it is then scored on A or on another dataset
-        train_key = config_key(name, cfg.train_dataset if prep.transfer else cfg.dataset, protocol.to_dict(),
-                               cfg.profile, cfg.seed, prep.train_meta["fingerprint"], options, cfg.train_fraction)
-        key = train_key
+        key = training_key(cfg, name, prep)
         draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(),
                  "profile": cfg.profile, "seed": cfg.seed, "variant": variant_label(options, cfg.train_fraction)}
         if prep.transfer:
@@ -220,7 +216,7 @@ def run(cfg: RunConfig) -> list[dict]:
                 print(f"{name}: reusing {path} (same configuration; --force to redo)")
                 results.append(old)
                 continue
-        results.append(run_model(cfg, name, prep, key, train_key, path))
+        results.append(run_model(cfg, name, prep, key, path))
     return results
 
 
@@ -236,10 +232,21 @@ def with_row_features(predictor, splits: dict, protocol, meta: dict, cfg) -> dic
     return {name: split.with_row_features(features) for name, split in splits.items()}
 
 
-def run_model(cfg, name, prep: Prepared, key, train_key, path) -> dict:
+def training_key(cfg: RunConfig, name: str, prep: Prepared) -> str:
+    """The configuration key of the training side of one model: it names the checkpoint directory,
+    so a model trained on A is trained once, whether it is then scored on A or on another dataset
+    (or probed by `bench analyze`)."""
+    return config_key(name, cfg.train_dataset if prep.transfer else cfg.dataset, prep.protocol.to_dict(),
+                      cfg.profile, cfg.seed, prep.train_meta["fingerprint"], prep.model_options[name],
+                      cfg.train_fraction)
+
+
+def fitted_model(cfg: RunConfig, name: str, prep: Prepared):
+    """(predictor fitted on the training splits, training splits, test-side splits, the training set
+    used, fit seconds); a finished training of the same configuration is resumed, not redone."""
     cls = registry.model(name)
     protocol, options = prep.protocol, prep.model_options[name]
-    workdir = cache_root() / "checkpoints" / f"{name}-{train_key}"
+    workdir = cache_root() / "checkpoints" / f"{name}-{training_key(cfg, name, prep)}"
     if cfg.force and workdir.exists():          # --force redoes the training too, not only the scoring
         shutil.rmtree(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -252,7 +259,13 @@ def run_model(cfg, name, prep: Prepared, key, train_key, path) -> dict:
     train = random_fraction(train_splits["train"], cfg.train_fraction, cfg.seed)
     start = time.perf_counter()
     predictor.fit(train, train_splits["val"])
-    train_seconds = time.perf_counter() - start
+    return predictor, train_splits, splits, train, time.perf_counter() - start
+
+
+def run_model(cfg, name, prep: Prepared, key, path) -> dict:
+    cls = registry.model(name)
+    protocol, options = prep.protocol, prep.model_options[name]
+    predictor, train_splits, splits, train, train_seconds = fitted_model(cfg, name, prep)
     writer = PredictionWriter(preds_dir(path), len(splits["test"]))
     try:
         scores, eval_seconds = evaluate(predictor, splits["test"], protocol, cfg.progress, writer)
