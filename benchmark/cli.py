@@ -52,6 +52,16 @@ def cmd_run(args):
     print(f"results written under {cfg.out}/")
 
 
+def cmd_analyze(args):
+    """`bench analyze NAME ...`: the analysis registered as NAME parses the rest of the line."""
+    analysis = registry.load("analysis", args.name)
+    parser = argparse.ArgumentParser(prog=f"bench analyze {args.name}", description=analysis.description)
+    analysis.add_arguments(parser)
+    options = parser.parse_args(args.options)
+    for path in analysis().run(options):
+        print(path)
+
+
 def cmd_list(args):
     if args.kind == "protocols":
         for name in registry.names("protocol"):
@@ -252,6 +262,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="redo models whose results already exist")
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(func=cmd_run)
+
+    an = sub.add_parser("analyze", help="a registered analysis (bench.analyses), e.g. behaviour; "
+                        "`bench analyze NAME --help` for its options")
+    an.add_argument("name", help="registered analysis")
+    an.add_argument("options", nargs=argparse.REMAINDER, help="the analysis' own options")
+    an.set_defaults(func=cmd_analyze)
 
     ls = sub.add_parser("list", help="list registered models, datasets or protocols")
     ls.add_argument("kind", choices=("models", "datasets", "protocols"))

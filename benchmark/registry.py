@@ -6,7 +6,8 @@ Built-ins register in this package's pyproject.toml exactly as a third-party pac
     mymodel = "mypackage.module:MyPredictor"      # a benchmark.contracts.Predictor subclass
 
 Groups: `bench.models` (Predictor subclasses), `bench.datasets` (DatasetAdapter subclasses),
-`bench.protocols` (Protocol instances).
+`bench.protocols` (Protocol instances), `bench.analyses` (benchmark.analyses.Analysis subclasses, run
+by `bench analyze NAME`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from importlib.metadata import entry_points
 
 from benchmark.errors import BenchError, UnknownName
 
-GROUPS = {"model": "bench.models", "dataset": "bench.datasets", "protocol": "bench.protocols"}
+GROUPS = {"model": "bench.models", "dataset": "bench.datasets", "protocol": "bench.protocols",
+          "analysis": "bench.analyses"}
 
 
 @cache
@@ -51,11 +53,12 @@ def load(kind: str, name: str):
 
 
 def _check(kind, name, obj):
+    from benchmark.analyses import Analysis
     from benchmark.contracts import Predictor
     from benchmark.data.base import DatasetAdapter
     from benchmark.protocol import Protocol
 
-    expected = {"model": Predictor, "dataset": DatasetAdapter, "protocol": Protocol}[kind]
+    expected = {"model": Predictor, "dataset": DatasetAdapter, "protocol": Protocol, "analysis": Analysis}[kind]
     ok = isinstance(obj, expected) if kind == "protocol" else isinstance(obj, type) and issubclass(obj, expected)
     if not ok:
         raise BenchError(f"{kind} '{name}' is registered as {obj!r}, not a {expected.__name__}")
