@@ -171,7 +171,7 @@ def render_transfer(key, settings: dict, fmt: str) -> str:
            f"Data fingerprints: {fingerprints}.")
     if profile == "quick":
         cap += (" Profile quick: every neural model gets the same 320-step smoke-test budget and is far from "
-                "converged; the headline converged profile is not available yet.")
+                "converged; this pair has no results of the headline profile (converge) yet.")
     if fmt == "tex":
         return (f"\\begin{{table}}[t]\n\\centering\n\\caption{{{_tex_escape(cap)}}}\n{_tex_bold(table)}\n"
                 "\\end{table}\n")
