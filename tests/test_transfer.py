@@ -2,6 +2,7 @@
 fixtures under one protocol, and the refusal of pairs one protocol cannot bridge."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -152,3 +153,20 @@ def test_train_options_need_a_train_dataset(ngsim_dir, capsys, monkeypatch):
     err = refused(["--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--train-set", "location=us-101"],
                   capsys, monkeypatch)
     assert "--train-set need --train-dataset" in err
+
+
+COMMITTED = Path(__file__).resolve().parent.parent / "leaderboards" / "transfer"
+
+
+@pytest.mark.skipif(not (COMMITTED / "runs").is_dir(), reason="no committed transfer results")
+def test_committed_transfer_tables_rerender_byte_for_byte(tmp_path):
+    from benchmark.leaderboard import write_leaderboards
+    from benchmark.results import load_results
+
+    results = load_results(COMMITTED / "runs")
+    assert any(r.get("train_dataset") for r in results)
+    for path in write_leaderboards(results, tmp_path):
+        committed = COMMITTED / path.name
+        assert committed.exists(), f"{committed.name} is not committed (bench leaderboard --runs "\
+                                   "leaderboards/transfer/runs --out leaderboards/transfer)"
+        assert committed.read_bytes() == path.read_bytes(), f"{committed.name} differs from a fresh render"
