@@ -23,6 +23,11 @@ def parse_sets(pairs) -> dict:
     return out
 
 
+def no_results(runs) -> BenchError:
+    """The error of a command that reads stored results from a directory holding none."""
+    return BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+
+
 def check_device(device: str):
     if device.startswith("cuda"):
         import torch
@@ -37,7 +42,7 @@ def cmd_run(args):
     from benchmark.runner import RunConfig, run
 
     check_device(args.device)
-    models = [m for m in args.models.split(",") if m] if args.models else registry.names("model")
+    models = [m for m in args.models.split(",") if m] if args.models else registry.default_models()
     cfg = RunConfig(models=models, dataset=args.dataset, data_dir=args.data_dir, protocol=args.protocol,
                     sets=parse_sets(args.set), seed=args.seed, profile=args.profile, device=args.device,
                     out=Path(args.out), rebuild_cache=args.rebuild_cache, progress=not args.no_progress,
@@ -60,6 +65,15 @@ def cmd_analyze(args):
     options = parser.parse_args(args.options)
     for path in analysis().run(options):
         print(path)
+
+
+def cmd_sweep(args):
+    from benchmark.sweep import run_sweep, sweep_from_args
+
+    if args.device:
+        check_device(args.device)
+    sweep, dry_run = sweep_from_args(args)
+    run_sweep(sweep, dry_run=dry_run, progress=not args.no_progress)
 
 
 def cmd_list(args):
@@ -89,8 +103,8 @@ def cmd_leaderboard(args):
         raise BenchError(f"{runs}: no such directory (expected stored results from `bench run`)")
     results = load_results(runs)
     if not results:
-        raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
-    for path in write_leaderboards(results, Path(args.out)):
+        raise no_results(runs)
+    for path in write_leaderboards(results, Path(args.out), reference=args.reference, n_boot=args.bootstrap):
         print(path)
 
 
@@ -102,7 +116,7 @@ def cmd_audit(args):
     runs = Path(args.runs)
     results = load_results(runs) if runs.is_dir() else []
     if not results:
-        raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+        raise no_results(runs)
     out = Path(args.out or runs)
     out.mkdir(parents=True, exist_ok=True)
     for key, group in group_results(results).items():
@@ -124,7 +138,7 @@ def cmd_rescore(args):
     runs = Path(args.runs)
     paths = sorted(runs.glob("*.json")) if runs.is_dir() else []
     if not paths:
-        raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+        raise no_results(runs)
     for path in paths:
         rescore_file(path, n_boot=args.bootstrap)
         print(f"rescored {path}")
@@ -157,7 +171,7 @@ def cmd_plot(args):
         runs = Path(args.runs)
         results = load_results(runs) if runs.is_dir() else []
         if not results:
-            raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+            raise no_results(runs)
         for key, group in group_results(results).items():
             if args.kind == "rmse":
                 written += plots.plot_rmse(group, out / f"rmse__{group_basename(key)}", split=args.split)
@@ -193,14 +207,9 @@ def cmd_plot(args):
 def cmd_perf(args):
     from benchmark.perf import run_perf
 
-    for fig in run_perf(rows=args.rows, only=args.only):
-        if args.json:
-            print(json.dumps(fig), flush=True)
-        else:
-            extra = ""
-            if fig.get("ratio") is not None:
-                extra = f"  (baseline {fig['baseline']:.4g}, ratio {fig['ratio']:.1f}x)"
-            print(f"{fig['name']}: {fig['value']:.4g} {fig['unit']}{extra}", flush=True)
+    check_device(args.device)
+    for fig in run_perf(rows=args.rows, only=args.only, device=args.device):
+        print(json.dumps(fig.to_dict()) if args.json else fig.text(), flush=True)
 
 
 def cmd_data(args):
@@ -215,7 +224,7 @@ def cmd_data(args):
 
         adapter = registry.dataset(args.dataset)
         sets = parse_sets(args.set)
-        options = {k: v for k, v in sets.items() if k in getattr(adapter, "option_names", ())}
+        options = {k: v for k, v in sets.items() if k in adapter.option_names}
         protocol = with_overrides(registry.protocol(args.protocol), {k: v for k, v in sets.items() if k not in options})
         data = adapter.load(args.data_dir, options, progress=not args.no_progress)
         for path in export_cslstm_mat(data, protocol, Path(args.out)):
@@ -271,6 +280,31 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("options", nargs=argparse.REMAINDER, help="the analysis' own options")
     an.set_defaults(func=cmd_analyze)
 
+    sw = sub.add_parser("sweep", help="a grid of runs (models x datasets x seeds x settings), locally or on Ray")
+    sw.add_argument("file", nargs="?", help="a TOML sweep file (else the grid from the options below)")
+    sw.add_argument("--models", help="comma-separated model names")
+    sw.add_argument("--datasets", help="comma-separated dataset names (default sim-us101)")
+    sw.add_argument("--data-dir", help="raw data directory (one dataset only)")
+    sw.add_argument("--seeds", help="e.g. 0-4 or 0,1,2 (default 0)")
+    sw.add_argument("--set", action="append", metavar="KEY=VALUE", help="a setting of every cell (repeatable)")
+    sw.add_argument("--set-grid", action="append", metavar="KEY=V1,V2",
+                    help="a setting swept over its values (repeatable; cells are the product)")
+    sw.add_argument("--protocol")
+    sw.add_argument("--profile")
+    sw.add_argument("--device")
+    sw.add_argument("--train-fraction", type=float)
+    sw.add_argument("--out", help="results directory (default runs, or the file's `out`)")
+    sw.add_argument("--bootstrap", type=int, help="bootstrap resamples for each result's 95%% interval")
+    sw.add_argument("--executor", choices=("local", "ray"), help="local process pool (default) or Ray")
+    sw.add_argument("--workers", type=int, help="local worker processes (default 1)")
+    sw.add_argument("--address", help="Ray cluster: auto or ray://HOST:PORT (default: a local Ray)")
+    sw.add_argument("--cache-dir", help="index and checkpoint cache, on storage that every Ray node sees")
+    sw.add_argument("--cpus-per-cell", type=int, help="Ray CPUs per cell (default 1 for quick, 2 otherwise)")
+    sw.add_argument("--logs", help="per-cell log files (default OUT/logs)")
+    sw.add_argument("--dry-run", action="store_true", help="list the cells, which are done, and cost estimates")
+    sw.add_argument("--no-progress", action="store_true")
+    sw.set_defaults(func=cmd_sweep)
+
     ls = sub.add_parser("list", help="list registered models, datasets or protocols")
     ls.add_argument("kind", choices=("models", "datasets", "protocols"))
     ls.set_defaults(func=cmd_list)
@@ -279,6 +313,10 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--runs", default="leaderboards/runs",
                     help="stored results (default: the committed ones, re-rendered in place)")
     lb.add_argument("--out", default="leaderboards")
+    lb.add_argument("--reference", metavar="MODEL",
+                    help="add a paired comparison of every model against MODEL, per horizon")
+    lb.add_argument("--bootstrap", type=int, default=1000,
+                    help="bootstrap draws for intervals over seeds and for paired comparisons")
     lb.set_defaults(func=cmd_leaderboard)
 
     au = sub.add_parser("audit", help="re-score stored predictions under each evaluation convention")
@@ -319,7 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
     pf = sub.add_parser("perf", help="performance figures, one per line")
     pf.add_argument("--json", action="store_true")
     pf.add_argument("--rows", type=int, default=1_000_000, help="raw rows of the generated indexing input")
-    pf.add_argument("--only", help="comma-separated figure groups (core, immkf, graph, neural, bat)")
+    pf.add_argument("--only", help="comma-separated figure groups: entry-point names of the bench.perf group "
+                                   "(built in: core, immkf, neural, graph, bat)")
+    pf.add_argument("--device", default="cpu", help="torch device of the model groups: cpu | cuda[:N]")
     pf.set_defaults(func=cmd_perf)
 
     d = sub.add_parser("data", help="dataset tools")

@@ -22,7 +22,15 @@ from benchmark.contracts import FitContext, random_fraction
 from benchmark.errors import BadInput, BenchError
 from benchmark.predictions import PredictionWriter, preds_dir
 from benchmark.protocol import canonical_field, with_overrides
-from benchmark.results import config_key, provenance, result_path, variant_label, write_json
+from benchmark.results import (
+    code_identity,
+    config_key,
+    provenance,
+    result_path,
+    variant_label,
+    vehicle_sums,
+    write_json,
+)
 from benchmark.scoring import SampleScores, score_batch, summarise
 from benchmark.windowing import split_sets
 
@@ -65,10 +73,10 @@ def sort_overrides(sets: dict, models: list, adapter, protocol):
                 per_model[m][option] = value
         elif canonical_field(key) in protocol_fields:
             proto[key] = value
-        elif key in getattr(adapter, "option_names", ()):
+        elif key in adapter.option_names:
             data[key] = value
         else:
-            valid = sorted(protocol_fields | set(getattr(adapter, "option_names", ())))
+            valid = sorted(protocol_fields | set(adapter.option_names))
             raise BenchError(f"--set {key}: not a protocol field, a {adapter.name} option or MODEL.option; "
                              f"valid keys: {', '.join(valid)}")
     return proto, data, per_model
@@ -105,7 +113,7 @@ def check_usable(tracks, index, meta, protocol, adapter):
         what = (f"no usable vehicle: none has {protocol.min_past_rows + 1} rows ({protocol.min_past_rows} "
                 "frames of history) and a later frame")
         source = info.get("source", f"recording {number}")
-        if not getattr(adapter, "allow_unusable_recordings", False) or not with_samples:
+        if not adapter.allow_unusable_recordings or not with_samples:
             raise BadInput(source, what)
         print(f"bench: warning: {source}: {what}; it adds no sample", file=sys.stderr)
 
@@ -153,6 +161,8 @@ class Prepared:
     meta: dict
     options: dict
     transfer: bool
+    adapter: object = None
+    train_adapter: object = None
 
 
 def train_dataset_options(sets: dict, adapter, name: str) -> dict:
@@ -171,8 +181,9 @@ def prepare_run(cfg: RunConfig) -> Prepared:
     if cfg.train_dataset is None:
         if cfg.train_data_dir is not None or cfg.train_sets:
             raise BenchError("--train-data-dir / --train-set need --train-dataset")
-        protocol, _, options, model_options, splits, meta = prepare(cfg)
-        return Prepared(protocol, model_options, splits, meta, options, splits, meta, options, False)
+        protocol, adapter, options, model_options, splits, meta = prepare(cfg)
+        return Prepared(protocol, model_options, splits, meta, options, splits, meta, options, False, adapter,
+                        adapter)
     from benchmark.transfer import check_bridgeable
 
     test_adapter, train_adapter = available_adapter(cfg.dataset), available_adapter(cfg.train_dataset)
@@ -190,7 +201,7 @@ def prepare_run(cfg: RunConfig) -> Prepared:
         print(f"note: the training and test data are the same ({cfg.dataset}, fingerprint {meta['fingerprint']}): "
               "a plain run")
     return Prepared(protocol, model_options, train_splits, train_meta, train_options, splits, meta, options,
-                    not same)
+                    not same, test_adapter, train_adapter)
 
 
 def run(cfg: RunConfig) -> list[dict]:
@@ -201,23 +212,46 @@ def run(cfg: RunConfig) -> list[dict]:
     protocol = prep.protocol
     results = []
     for name in cfg.models:
-        options = prep.model_options[name]
-        key = training_key(cfg, name, prep)
-        draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(),
-                 "profile": cfg.profile, "seed": cfg.seed, "variant": variant_label(options, cfg.train_fraction)}
-        if prep.transfer:
-            key = config_key(name, [cfg.train_dataset, cfg.dataset], protocol.to_dict(), cfg.profile, cfg.seed,
-                             [prep.train_meta["fingerprint"], prep.meta["fingerprint"]], options, cfg.train_fraction)
-            draft |= {"train_dataset": cfg.train_dataset, "train_data_fingerprint": prep.train_meta["fingerprint"]}
-        path = result_path(cfg.out, draft)
-        if path.exists() and not cfg.force:
-            old = json.loads(path.read_text())
-            if old.get("config_key") == key:
-                print(f"{name}: reusing {path} (same configuration; --force to redo)")
-                results.append(old)
-                continue
+        key, path = planned(cfg, name, protocol, prep.adapter, prep.meta["fingerprint"], prep.model_options[name],
+                            prep)
+        old = finished(path, key)
+        if old is not None and not cfg.force:
+            print(f"{name}: reusing {path} (same configuration and code; --force to redo)")
+            results.append(old)
+            continue
         results.append(run_model(cfg, name, prep, key, path))
     return results
+
+
+def planned(cfg: RunConfig, name: str, protocol, adapter, fingerprint: str, options: dict,
+            prep: Prepared | None = None) -> tuple[str, Path]:
+    """(configuration key, result path) of model `name` in `cfg`: what `run` writes and checks. For a
+    transfer run (`prep.transfer`), both datasets, both fingerprints and both adapters' code are in the
+    key, and the training dataset in the file name."""
+    code = code_identity(registry.model(name), adapter)
+    draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(), "profile": cfg.profile,
+             "seed": cfg.seed, "variant": variant_label(options, cfg.train_fraction)}
+    if prep is None or not prep.transfer:
+        key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, fingerprint, options,
+                         cfg.train_fraction, code)
+        return key, result_path(cfg.out, draft)
+    train_fp = prep.train_meta["fingerprint"]
+    code = code | {"train_adapter": str(getattr(prep.train_adapter, "version", "1"))}
+    key = config_key(name, [cfg.train_dataset, cfg.dataset], protocol.to_dict(), cfg.profile, cfg.seed,
+                     [train_fp, fingerprint], options, cfg.train_fraction, code)
+    draft |= {"train_dataset": cfg.train_dataset, "train_data_fingerprint": train_fp}
+    return key, result_path(cfg.out, draft)
+
+
+def finished(path: Path, key: str) -> dict | None:
+    """The stored result at `path` if it has configuration key `key` (else None: it is to be run)."""
+    if not path.exists():
+        return None
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return old if isinstance(old, dict) and old.get("config_key") == key else None
 
 
 def with_row_features(predictor, splits: dict, protocol, meta: dict, cfg) -> dict:
@@ -233,12 +267,12 @@ def with_row_features(predictor, splits: dict, protocol, meta: dict, cfg) -> dic
 
 
 def training_key(cfg: RunConfig, name: str, prep: Prepared) -> str:
-    """The configuration key of the training side of one model: it names the checkpoint directory,
-    so a model trained on A is trained once, whether it is then scored on A or on another dataset
-    (or probed by `bench analyze`)."""
+    """The configuration key of the training side of one model (the key of the plain run on the
+    training dataset): it names the checkpoint directory, so a model trained on A is trained once,
+    whether it is then scored on A or on another dataset (or probed by `bench analyze`)."""
     return config_key(name, cfg.train_dataset if prep.transfer else cfg.dataset, prep.protocol.to_dict(),
                       cfg.profile, cfg.seed, prep.train_meta["fingerprint"], prep.model_options[name],
-                      cfg.train_fraction)
+                      cfg.train_fraction, code_identity(registry.model(name), prep.train_adapter))
 
 
 def fitted_model(cfg: RunConfig, name: str, prep: Prepared):
@@ -285,11 +319,14 @@ def run_model(cfg, name, prep: Prepared, key, path) -> dict:
                     "test": len(splits["test"]), "train_used": len(train)},
         "splits": summarise(scores, protocol, n_boot=cfg.n_boot, seed=cfg.seed),
         "train_seconds": round(train_seconds, 3), "eval_seconds": round(eval_seconds, 3),
+        "code": code_identity(cls, registry.dataset(cfg.dataset)),
+        "per_vehicle": vehicle_sums(scores, protocol),
         "training": predictor.training_report(),
         "provenance": provenance(),
         "predictions": preds_dir(path).name,
     }
     if prep.transfer:       # fitted on train_dataset's train / val splits, scored on dataset's test split
+        result["code"]["train_adapter"] = str(getattr(prep.train_adapter, "version", "1"))
         result |= {"train_dataset": cfg.train_dataset, "train_data_fingerprint": prep.train_meta["fingerprint"],
                    "train_data_dir": cfg.train_data_dir, "train_data_options": prep.train_options,
                    "data_options": prep.options}

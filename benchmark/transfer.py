@@ -47,7 +47,7 @@ def check_bridgeable(protocol, train: tuple, test: tuple) -> None:
     train, test: (dataset name, adapter, data_dir, options). Reads at most file headers.
     """
     sides = (("training", *train), ("test", *test))
-    pre_windowed = [hasattr(adapter, "index") for _, _, adapter, _, _ in sides]
+    pre_windowed = [bool(getattr(adapter, "prewindowed", False)) for _, _, adapter, _, _ in sides]
     if protocol.split_rule == "from-file" and not all(pre_windowed):
         name = next(s[1] for s, pre in zip(sides, pre_windowed) if not pre)
         raise BenchError(f"protocol {protocol.name} takes splits and labels from pre-windowed files; "
