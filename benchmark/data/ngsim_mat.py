@@ -473,6 +473,7 @@ class NgsimMatAdapter(DatasetAdapter):
                    "splits and labels as given")
     version = "1"
     option_names = ("location",)
+    rate_hz = 10.0
     prewindowed = True
 
     def check_protocol(self, protocol) -> None:
