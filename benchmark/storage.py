@@ -12,6 +12,7 @@ Temporary names (and the removal of those a killed run left) are benchmark.files
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import zlib
@@ -109,9 +110,14 @@ def check_writable_dir(path, flag: str = "--out") -> None:
     if path.exists() and not path.is_dir():
         raise BenchError(f"{flag} {path}: exists and is not a directory")
     probe = path / f".write-test.{os.getpid()}"
+    created = [d for d in (path, *path.parents) if not d.exists()]   # removed again: a refused run leaves nothing
     try:
         path.mkdir(parents=True, exist_ok=True)
         os.close(os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
         os.unlink(probe)
     except OSError as exc:
         raise BenchError(f"{flag} {path}: not writable ({exc.strerror or exc})") from None
+    finally:
+        for directory in created:
+            with contextlib.suppress(OSError):
+                directory.rmdir()
