@@ -129,12 +129,11 @@ def render_transfer(key, settings: dict, fmt: str) -> str:
 
     a, b, proto, profile = key
     cross = settings.get("AB", {})
-    models = sorted(cross)
+    models = sorted(set().union(*(settings[s] for s in settings)))
     first = next(iter(cross.values()))
     heads = [f"{h:g} s" for h in first["horizons_s"]]
     n_h = len(heads)
-    names = {"AA": f"trained and scored on {a}", "AB": f"trained on {a}, scored on {b}",
-             "BB": f"trained and scored on {b}"}
+    names = {"AA": f"{a} → {a}", "AB": f"{a} → {b}", "BB": f"{b} → {b}"}
     present = [s for s in ("AA", "AB", "BB") if settings.get(s)]
     rmse = {s: [settings[s][m]["splits"]["overall"]["rmse_m"] if m in settings[s] else [None] * n_h
                 for m in models] for s in present}
@@ -152,7 +151,7 @@ def render_transfer(key, settings: dict, fmt: str) -> str:
         rows.append([names[s], "N (test samples)"] + [str(x) for x in n])
     taus = []
     for other in [s for s in ("AA", "BB") if s in present]:
-        cells = [f"Kendall tau: ranking {names['AB']} vs {names[other]}", ""]
+        cells = [f"Kendall tau, ranks {names['AB']} vs {names[other]}", ""]
         for h in range(n_h):
             tau = kendall_tau(rank["AB"][h], rank[other][h])
             cells.append("–" if tau is None else f"{tau:+.2f}")
@@ -165,9 +164,10 @@ def render_transfer(key, settings: dict, fmt: str) -> str:
         for fp_train, fp_test in sorted({(r.get("train_data_fingerprint", r["data_fingerprint"]),
                                           r["data_fingerprint"]) for r in settings[s].values()}))
     cap = (f"Train on {a}, test on {b}: RMSE (m) per horizon, protocol {proto} (error frame {p['error_frame']}, "
-           f"horizon {p['horizon']}, mode {p['mode']}), profile {profile}, seed {first['seed']}; every model "
-           f"fitted on the train / val splits of the dataset it was trained on and scored on the test split of "
-           f"the dataset it is scored on; (k) = rank within the setting at that horizon (bold: best). "
+           f"horizon {p['horizon']}, mode {p['mode']}), profile {profile}, seed {first['seed']}. Setting X → Y: "
+           f"fitted on the train / val splits of X, scored on the test split of Y (the same test samples for "
+           f"{a} → {b} and {b} → {b}); (k) = rank within the setting at that horizon (bold: best); – = not run. "
+           f"Kendall tau (tau-b) compares the ranks of the models present in both settings. "
            f"Data fingerprints: {fingerprints}.")
     if profile == "quick":
         cap += (" Profile quick: every neural model gets the same 320-step smoke-test budget and is far from "

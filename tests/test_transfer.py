@@ -82,8 +82,7 @@ def test_train_on_ngsim_score_on_commonroad(ngsim_dir, cr_dir, tmp_path, capsys)
     md = (boards / "commonroad__deo2018__quick.md").read_text()
     assert "| cv [trained on ngsim]" in md and "| cv  " in md
     table = (boards / "ngsim_to_commonroad__deo2018__quick.md").read_text()
-    for setting in ("trained and scored on ngsim", "trained on ngsim, scored on commonroad",
-                    "trained and scored on commonroad", "Kendall tau"):
+    for setting in ("| ngsim → ngsim ", "| ngsim → commonroad ", "| commonroad → commonroad ", "Kendall tau"):
         assert setting in table
     assert ab["commonroad__cv__trained-on-ngsim__deo2018__quick__seed0.json"]["train_data_fingerprint"] in table
     assert (boards / "ngsim_to_commonroad__deo2018__quick.tex").exists()
