@@ -134,7 +134,7 @@ def test_an_interrupted_converge_run_resumes_bit_identically(tmp_path):
 def test_converge_options_are_checked():
     with pytest.raises(BenchError, match="only under --profile converge"):
         TinyModel(FitContext(PROTOCOL, progress=False, options={"patience": "5"})).settings()
-    with pytest.raises(BenchError, match="patience must be an integer >= 1"):
+    with pytest.raises(BenchError, match="patience=0.*: expected an integer >= 1"):
         converge_model(patience="0").settings()
     with pytest.raises(BenchError, match="max_pretrain_steps"):
         converge_model(max_pretrain_steps="40").settings()

@@ -131,17 +131,18 @@ def test_local_two_workers_equal_serial_runs_and_rerun_skips(serial, tmp_path, c
 def test_failing_cell_is_reported_and_others_finish(ngsim_dir, tmp_path, capsys):
     out = tmp_path / "runs"
     cells = [Cell("cv", "ngsim", 0, data_dir=str(ngsim_dir)),
-             Cell("immkf", "ngsim", 0, (("immkf.fit_samples", "0"),), data_dir=str(ngsim_dir)),
+             # a failure only the data can show (a bad option is refused while planning)
+             Cell("immkf", "ngsim", 0, data_dir=str(ngsim_dir), train_fraction=1e-6),
              Cell("cv", "ngsim", 1, data_dir=str(ngsim_dir))]
     with pytest.raises(BenchError) as info:
         run_sweep(Sweep(cells=cells, out=out, n_boot=10, workers=2), progress=False)
     assert info.value.exit_code == 1 and "1 of 3 cells failed" in str(info.value)
     err = capsys.readouterr().err
-    assert "FAILED immkf on ngsim, seed 0, immkf.fit_samples=0: immkf: the training subsample" in err
+    assert "FAILED immkf on ngsim, seed 0: --train-fraction 1e-06 keeps 0 of the" in err
     assert sorted(p.name for p in out.glob("*.json")) == ["ngsim__cv__deo2018__quick__seed0.json",
                                                            "ngsim__cv__deo2018__quick__seed1.json"]
     log = next((out / "logs").glob("*immkf*.log")).read_text()
-    assert "bench: error: immkf: the training subsample" in log
+    assert "bench: error: --train-fraction 1e-06 keeps 0 of the" in log
 
 
 def test_ray_local_cluster_equals_serial_runs(serial, tmp_path, capsys):
