@@ -131,6 +131,8 @@ class RoundAdapter(DatasetAdapter):
     description = "rounD roundabout drone data (NN_tracks.csv + metadata), motor vehicles, 10 Hz, no lanes"
     version = "1"
     option_names = ("recordings",)
+    rate_hz = 10.0                 # resampled
+    has_lanes = False
 
     def check_protocol(self, protocol) -> None:
         """A roundabout has no lanes: every lane-based rule is refused before loading."""
