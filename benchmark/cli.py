@@ -47,13 +47,25 @@ def cmd_run(args):
     cfg = RunConfig(models=models, dataset=args.dataset, data_dir=args.data_dir, protocol=args.protocol,
                     sets=parse_sets(args.set), seed=args.seed, profile=args.profile, device=args.device,
                     out=Path(args.out), rebuild_cache=args.rebuild_cache, progress=not args.no_progress,
-                    train_fraction=args.train_fraction, n_boot=args.bootstrap, force=args.force)
+                    train_fraction=args.train_fraction, n_boot=args.bootstrap, force=args.force,
+                    train_dataset=args.train_dataset, train_data_dir=args.train_data_dir,
+                    train_sets=parse_sets(args.train_set))
     results = run(cfg)
     print(render_group(results, "md"))
     if cfg.profile == "quick":
         print("note: profile 'quick' gives every neural model the same 320-step smoke-test budget; they are far "
               "from converged. Compare architectures with --profile converge.")
     print(f"results written under {cfg.out}/")
+
+
+def cmd_analyze(args):
+    """`bench analyze NAME ...`: the analysis registered as NAME parses the rest of the line."""
+    analysis = registry.load("analysis", args.name)
+    parser = argparse.ArgumentParser(prog=f"bench analyze {args.name}", description=analysis.description)
+    analysis.add_arguments(parser)
+    options = parser.parse_args(args.options)
+    for path in analysis().run(options):
+        print(path)
 
 
 def cmd_sweep(args):
@@ -241,9 +253,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--models", help="comma-separated model names (default: every registered model)")
     r.add_argument("--dataset", default=DEFAULT_DATASET)
     r.add_argument("--data-dir")
+    r.add_argument("--train-dataset", help="fit the models on this dataset's train / val splits and score them "
+                   "on --dataset's test split (default: --dataset)")
+    r.add_argument("--train-data-dir")
+    r.add_argument("--train-set", action="append", metavar="KEY=VALUE",
+                   help="dataset option of --train-dataset (repeatable)")
     r.add_argument("--protocol", default="deo2018")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="protocol field, dataset option, or MODEL.option (repeatable)")
+                   help="protocol field, dataset option (of --dataset), or MODEL.option (repeatable)")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--profile", choices=("quick", "paper", "converge"), default="quick")
     r.add_argument("--device", default="cpu")
@@ -254,6 +271,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="redo models whose results already exist")
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(func=cmd_run)
+
+    an = sub.add_parser("analyze", help="a registered analysis (bench.analyses), e.g. behaviour; "
+                        "`bench analyze NAME --help` for its options")
+    an.add_argument("name", help="registered analysis")
+    an.add_argument("options", nargs=argparse.REMAINDER, help="the analysis' own options")
+    an.set_defaults(func=cmd_analyze)
 
     sw = sub.add_parser("sweep", help="a grid of runs (models x datasets x seeds x settings), locally or on Ray")
     sw.add_argument("file", nargs="?", help="a TOML sweep file (else the grid from the options below)")

@@ -41,6 +41,16 @@ class DatasetAdapter(ABC):
     prewindowed: bool = False
     """True when the files hold windowed samples, not tracks (the CS-LSTM .mat layouts): the core
     then reads them only through `index`, since `load` cannot give a track table."""
+    has_lanes: bool = True
+    """False when the canonical table has no lane ids (a roundabout): a transfer run refuses a
+    protocol that reads lanes before loading anything (benchmark.transfer)."""
+    rate_hz: float | None = None
+    """Frame rate (Hz) of the canonical table, when the format fixes it; None: see frame_rate_hz."""
+
+    def frame_rate_hz(self, data_dir, options: dict) -> float | None:
+        """The frame rate of the canonical table `load` gives for these files, None if unknown
+        before loading. Default: the class's `rate_hz`."""
+        return self.rate_hz
 
     @abstractmethod
     def files(self, data_dir: Path, options: dict) -> list[Path]:
