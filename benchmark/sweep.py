@@ -230,11 +230,10 @@ def _resolved(cell: Cell):
     from benchmark.protocol import with_overrides
     from benchmark.runner import sort_overrides
 
-    from benchmark.training import PROFILES
-
-    if cell.profile not in PROFILES:
-        raise BenchError(f"unknown profile '{cell.profile}'; valid profiles: {', '.join(PROFILES)}")
     model_cls = registry.model(cell.model)
+    training = sys.modules.get("benchmark.training")      # loaded with any neural model; torch costs 3 CPU s
+    if training is not None and cell.profile not in training.PROFILES:
+        raise BenchError(f"unknown profile '{cell.profile}'; valid profiles: {', '.join(training.PROFILES)}")
     adapter = registry.dataset(cell.dataset)
     if not adapter.available:
         raise BenchError(f"dataset '{cell.dataset}' is not available: {adapter.unavailable_reason}")
