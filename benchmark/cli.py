@@ -23,6 +23,11 @@ def parse_sets(pairs) -> dict:
     return out
 
 
+def no_results(runs) -> BenchError:
+    """The error of a command that reads stored results from a directory holding none."""
+    return BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+
+
 def check_device(device: str):
     if device.startswith("cuda"):
         import torch
@@ -37,7 +42,7 @@ def cmd_run(args):
     from benchmark.runner import RunConfig, run
 
     check_device(args.device)
-    models = [m for m in args.models.split(",") if m] if args.models else registry.names("model")
+    models = [m for m in args.models.split(",") if m] if args.models else registry.default_models()
     cfg = RunConfig(models=models, dataset=args.dataset, data_dir=args.data_dir, protocol=args.protocol,
                     sets=parse_sets(args.set), seed=args.seed, profile=args.profile, device=args.device,
                     out=Path(args.out), rebuild_cache=args.rebuild_cache, progress=not args.no_progress,
@@ -86,7 +91,7 @@ def cmd_leaderboard(args):
         raise BenchError(f"{runs}: no such directory (expected stored results from `bench run`)")
     results = load_results(runs)
     if not results:
-        raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+        raise no_results(runs)
     for path in write_leaderboards(results, Path(args.out), reference=args.reference, n_boot=args.bootstrap):
         print(path)
 
@@ -99,7 +104,7 @@ def cmd_audit(args):
     runs = Path(args.runs)
     results = load_results(runs) if runs.is_dir() else []
     if not results:
-        raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+        raise no_results(runs)
     out = Path(args.out or runs)
     out.mkdir(parents=True, exist_ok=True)
     for key, group in group_results(results).items():
@@ -121,7 +126,7 @@ def cmd_rescore(args):
     runs = Path(args.runs)
     paths = sorted(runs.glob("*.json")) if runs.is_dir() else []
     if not paths:
-        raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+        raise no_results(runs)
     for path in paths:
         rescore_file(path, n_boot=args.bootstrap)
         print(f"rescored {path}")
@@ -154,7 +159,7 @@ def cmd_plot(args):
         runs = Path(args.runs)
         results = load_results(runs) if runs.is_dir() else []
         if not results:
-            raise BenchError(f"{runs}: no result files (*.json written by `bench run`)")
+            raise no_results(runs)
         for key, group in group_results(results).items():
             if args.kind == "rmse":
                 written += plots.plot_rmse(group, out / f"rmse__{group_basename(key)}", split=args.split)
@@ -190,14 +195,9 @@ def cmd_plot(args):
 def cmd_perf(args):
     from benchmark.perf import run_perf
 
-    for fig in run_perf(rows=args.rows, only=args.only):
-        if args.json:
-            print(json.dumps(fig), flush=True)
-        else:
-            extra = ""
-            if fig.get("ratio") is not None:
-                extra = f"  (baseline {fig['baseline']:.4g}, ratio {fig['ratio']:.1f}x)"
-            print(f"{fig['name']}: {fig['value']:.4g} {fig['unit']}{extra}", flush=True)
+    check_device(args.device)
+    for fig in run_perf(rows=args.rows, only=args.only, device=args.device):
+        print(json.dumps(fig.to_dict()) if args.json else fig.text(), flush=True)
 
 
 def cmd_data(args):
@@ -212,7 +212,7 @@ def cmd_data(args):
 
         adapter = registry.dataset(args.dataset)
         sets = parse_sets(args.set)
-        options = {k: v for k, v in sets.items() if k in getattr(adapter, "option_names", ())}
+        options = {k: v for k, v in sets.items() if k in adapter.option_names}
         protocol = with_overrides(registry.protocol(args.protocol), {k: v for k, v in sets.items() if k not in options})
         data = adapter.load(args.data_dir, options, progress=not args.no_progress)
         for path in export_cslstm_mat(data, protocol, Path(args.out)):
@@ -334,7 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
     pf = sub.add_parser("perf", help="performance figures, one per line")
     pf.add_argument("--json", action="store_true")
     pf.add_argument("--rows", type=int, default=1_000_000, help="raw rows of the generated indexing input")
-    pf.add_argument("--only", help="comma-separated figure groups (core, immkf, graph, neural, bat)")
+    pf.add_argument("--only", help="comma-separated figure groups: entry-point names of the bench.perf group "
+                                   "(built in: core, immkf, neural, graph, bat)")
+    pf.add_argument("--device", default="cpu", help="torch device of the model groups: cpu | cuda[:N]")
     pf.set_defaults(func=cmd_perf)
 
     d = sub.add_parser("data", help="dataset tools")

@@ -127,6 +127,7 @@ def fit_converge(predictor, train, val, hp: dict, optimizer, scheduler, run, che
     `run` carries `best_network` (a CPU state dict) and `state` (a resumed ConvergeState or None).
     Returns the final state; the caller loads `run.best_network`.
     """
+    from benchmark.prefetch import prefetch
     from benchmark.training import TensorBatch
 
     state = run.state or ConvergeState(phase=phases_of(hp)[0])
@@ -137,9 +138,10 @@ def fit_converge(predictor, train, val, hp: dict, optimizer, scheduler, run, che
     while state.stop_reason is None:
         order = np.random.default_rng([predictor.context.seed, state.epoch]).permutation(len(train))
         started = time.perf_counter()
-        for b in range(state.batches_done, run.n_batches):
-            inputs = TensorBatch.from_batch(train.gather(order[b * batch_size:(b + 1) * batch_size]),
-                                            predictor.device)
+        first = state.batches_done
+        batches = prefetch((train.gather(order[b * batch_size:(b + 1) * batch_size])
+                            for b in range(first, run.n_batches)), TensorBatch.from_batch, predictor.device)
+        for b, inputs in enumerate(batches, start=first):
             loss = predictor.train_step(inputs, optimizer, state.phase, hp["grad_clip"])
             if scheduler is not None:
                 scheduler.step(state.epoch + (b + 1) / run.n_batches)
