@@ -490,7 +490,8 @@ class Progress:
 def run_sweep(sweep: Sweep, dry_run: bool = False, progress: bool = True) -> list[dict]:
     """Plan, then run every cell that is not done; returns [{cell, status, error, seconds}]."""
     if sweep.cache_dir:
-        os.environ["BENCH_CACHE"] = str(Path(sweep.cache_dir).resolve())
+        sweep.cache_dir = str(Path(sweep.cache_dir).resolve())
+        os.environ["BENCH_CACHE"] = sweep.cache_dir
     if sweep.workers < 1:
         raise BenchError(f"--workers {sweep.workers}: expected 1 or more")
     if sweep.executor not in ("local", "ray"):
@@ -590,14 +591,25 @@ def run_ray(sweep: Sweep, todo: list[Plan]) -> list[dict]:
     import ray
 
     cache = os.environ.get("BENCH_CACHE")
-    if not ray.is_initialized():
-        env = {"env_vars": {"BENCH_CACHE": cache}} if cache else None
+    started = not ray.is_initialized()
+    if started:
+        # this machine's cache for a Ray started here; on a cluster only a --cache-dir (shared storage)
+        shared = cache if cache and (sweep.cache_dir or not sweep.address) else None
+        env = {"env_vars": {"BENCH_CACHE": shared}} if shared else None
         kwargs = {"address": sweep.address} if sweep.address else {"num_cpus": cores()}
         try:
             ray.init(runtime_env=env, log_to_driver=False, **kwargs)
         except Exception as exc:
             raise BenchError(f"--executor ray: cannot start or reach Ray"
                              f"{' at ' + sweep.address if sweep.address else ''}: {one_line(exc)}") from None
+    try:
+        return _run_ray_tasks(ray, sweep, todo)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _run_ray_tasks(ray, sweep: Sweep, todo: list[Plan]) -> list[dict]:
     remote = ray.remote(run_cell_shipped)
     track = Progress(len(todo), max(1, int(ray.cluster_resources().get("CPU", 1))), {})
     pending = {}
