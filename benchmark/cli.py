@@ -42,7 +42,8 @@ def cmd_run(args):
     from benchmark.runner import RunConfig, run
 
     check_device(args.device)
-    models = [m for m in args.models.split(",") if m] if args.models else registry.default_models()
+    models = [m.strip() for m in args.models.split(",") if m.strip()] if args.models is not None \
+        else registry.default_models()
     cfg = RunConfig(models=models, dataset=args.dataset, data_dir=args.data_dir, protocol=args.protocol,
                     sets=parse_sets(args.set), seed=args.seed, profile=args.profile, device=args.device,
                     out=Path(args.out), rebuild_cache=args.rebuild_cache, progress=not args.no_progress,
@@ -150,7 +151,7 @@ def cmd_plot(args):
     from benchmark import plots
     from benchmark.leaderboard import group_basename, group_results
     from benchmark.predictions import load_predictions
-    from benchmark.results import load_results
+    from benchmark.results import load_results, read_result
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -171,10 +172,7 @@ def cmd_plot(args):
         if not args.result:
             raise BenchError(f"bench plot {args.kind}: needs --result RESULT.json")
         path = Path(args.result)
-        try:
-            result = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise BenchError(f"{path}: not a readable result file ({exc})") from None
+        result = read_result(path)
         preds = path.parent / result.get("predictions", "")
         if not result.get("predictions") or not preds.is_dir():
             raise BenchError(f"{preds}: no stored predictions next to {path.name}")
@@ -383,6 +381,10 @@ def main(argv=None) -> int:
     except BrokenPipeError:                 # output piped into `head` and closed
         sys.stderr.close()
         return 0
+    except OSError as exc:                  # a folder that cannot be created or written, a full disk
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"bench: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("bench: interrupted; finished results are kept", file=sys.stderr)
         return 130

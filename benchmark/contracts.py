@@ -34,6 +34,10 @@ class Batch:
     row_features {name: (B, 1+G, H, C) float32}  per-row features a model asked for (see
              `RowFeatureSpec`) of the ego (index 0) and its G neighbour slots at the H history
              points; 0 where a slot is empty. Empty unless the sample set has them attached.
+    lane_centres (B, L) float32 or None  lateral offset (metres, axis 0) from the ego at t to the
+             centre of each lane at the ego's longitudinal position, lane l (1 = leftmost) at
+             index l-1; NaN where unknown (see benchmark.windowing.LaneCentres). None when the
+             sample set knows no road (synthetic batches).
     """
 
     hist: np.ndarray
@@ -47,6 +51,7 @@ class Batch:
     ids: np.ndarray
     index: np.ndarray
     row_features: dict = field(default_factory=dict)
+    lane_centres: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.hist)
@@ -214,9 +219,26 @@ class Predictor(ABC):
     tiny_options: dict = {}
     # True: trained by a plain `bench run` (no --models); ablations and variants leave it False
     in_default_run: bool = False
+    # the options the model takes, {name: benchmark.options.Option} (types, ranges, choices);
+    # None = not declared: options are passed on unchecked
+    option_specs: dict | None = None
 
     def __init__(self, context: FitContext):
         self.context = context
+
+    @classmethod
+    def declared_options(cls) -> dict | None:
+        """{name: Option} of every option the model accepts (None: not declared)."""
+        return cls.option_specs
+
+    @classmethod
+    def check_options(cls, options: dict) -> dict:
+        """The typed `options`, or BenchError naming an unknown option or a bad value. The runner
+        calls it before any data is loaded."""
+        from benchmark.options import parse_options
+
+        declared = cls.declared_options()
+        return dict(options) if declared is None else parse_options(f"model '{cls.name}'", declared, options)
 
     @abstractmethod
     def fit(self, train: SampleSet, val: SampleSet) -> Predictor: ...
@@ -235,6 +257,11 @@ class Predictor(ABC):
         """How the last `fit` went (steps, epochs, wall seconds, validation curve, stopping reason),
         stored in the result JSON as `training`; None for models without a training loop."""
         return None
+
+    def report(self) -> dict:
+        """What the fit found, JSON-able (e.g. fitted parameters); stored in the result as
+        "model_report". Empty by default."""
+        return {}
 
     def row_feature_specs(self) -> list[RowFeatureSpec]:
         """The per-row features this model reads from `Batch.row_features` (none by default).
@@ -297,6 +324,6 @@ class ArraySampleSet(SampleSet):
     def gather(self, indices: np.ndarray) -> Batch:
         idx = np.asarray(indices, dtype=np.int64)
         arrays = {f: getattr(self.batch, f)[idx] for f in Batch.__dataclass_fields__
-                  if f not in ("index", "row_features")}
+                  if f not in ("index", "row_features") and getattr(self.batch, f) is not None}
         features = {name: values[idx] for name, values in self.batch.row_features.items()}
         return Batch(**arrays, index=idx, row_features=features)
