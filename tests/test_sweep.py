@@ -130,18 +130,21 @@ def test_local_two_workers_equal_serial_runs_and_rerun_skips(serial, tmp_path, c
 
 def test_failing_cell_is_reported_and_others_finish(ngsim_dir, tmp_path, capsys):
     out = tmp_path / "runs"
-    cells = [Cell("cv", "ngsim", 0, data_dir=str(ngsim_dir)),
-             Cell("immkf", "ngsim", 0, (("immkf.fit_samples", "0"),), data_dir=str(ngsim_dir)),
-             Cell("cv", "ngsim", 1, data_dir=str(ngsim_dir))]
+    blocked = out / "ngsim__cv__deo2018__quick__seed1.json"
+    blocked.mkdir(parents=True)                 # a directory where cv seed 1 must write its result
+    (blocked / "keep").write_text("")
+    cells = [Cell("cv", "ngsim", 0, data_dir=str(ngsim_dir)), Cell("cv", "ngsim", 1, data_dir=str(ngsim_dir)),
+             Cell("immkf", "ngsim", 0, tuple(sorted(IMM.items())), data_dir=str(ngsim_dir))]
     with pytest.raises(BenchError) as info:
         run_sweep(Sweep(cells=cells, out=out, n_boot=10, workers=2), progress=False)
     assert info.value.exit_code == 1 and "1 of 3 cells failed" in str(info.value)
     err = capsys.readouterr().err
-    assert "FAILED immkf on ngsim, seed 0, immkf.fit_samples=0: immkf: the training subsample" in err
-    assert sorted(p.name for p in out.glob("*.json")) == ["ngsim__cv__deo2018__quick__seed0.json",
-                                                           "ngsim__cv__deo2018__quick__seed1.json"]
-    log = next((out / "logs").glob("*immkf*.log")).read_text()
-    assert "bench: error: immkf: the training subsample" in log
+    (line,) = [x for x in err.splitlines() if x.startswith("sweep: FAILED")]
+    assert line.startswith("sweep: FAILED cv on ngsim, seed 1: ") and "(log: " in line
+    finished = sorted(json.loads(p.read_text())["model"] + str(json.loads(p.read_text())["seed"])
+                      for p in out.glob("*.json") if p.is_file())
+    assert finished == ["cv0", "immkf0"]
+    assert "== failed" in next((out / "logs").glob("*cv*seed1.log")).read_text()
 
 
 def test_ray_local_cluster_equals_serial_runs(serial, tmp_path, capsys):
