@@ -29,15 +29,15 @@ def find_reported_dir() -> Path:
 
 REPORTED_DIR = find_reported_dir()
 
-# registered dataset -> dataset name in the paper's tables, and how to label those rows
-REPORTED_AS = {
-    "ngsim": ("NGSIM", "reported"),
-    "ngsim-mat": ("NGSIM", "reported"),
-    "highd": ("HighD", "reported"),
-    "round": ("RounD", "reported"),
-    "sim-us101": ("NGSIM", "reported on NGSIM"),
-    "commonroad": ("NGSIM", "reported on NGSIM"),
-}
+
+def reported_as(dataset: str) -> tuple:
+    """(dataset name in the paper's tables, row label) of a registered dataset, from its adapter's
+    `reported_as`; (None, None) when it declares none or is not registered here."""
+    from benchmark import registry
+
+    if dataset not in registry.names("dataset"):
+        return None, None
+    return registry.load("dataset", dataset).reported_as or (None, None)
 
 
 def group_results(results: list[dict]) -> dict:
@@ -116,14 +116,14 @@ def overall_rows(results, key="rmse_m"):
 
 
 def reported_overall(dataset: str, n_horizons: int):
-    name, label = REPORTED_AS.get(dataset, (None, None))
+    name, label = reported_as(dataset)
     rows = [row for row in read_reported("table1") if row["dataset"] == name]
     return [[f"{row['model']} ({label})"] + [_num(row.get(f"rmse_{h}s")) for h in range(1, n_horizons + 1)]
             for row in rows]
 
 
 def reported_maneuver(dataset: str, n_horizons: int):
-    name, label = REPORTED_AS.get(dataset, (None, None))
+    name, label = reported_as(dataset)
     if name != "NGSIM":
         return []
     return [[row["split"], f"{row['model']} ({label})"]

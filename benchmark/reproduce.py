@@ -55,7 +55,7 @@ def reproduce(suite: str, base: RunConfig, tables_dir: Path, n_boot: int = 1000)
         results += run(cfg)
     tables_dir = Path(tables_dir)
     written = write_leaderboards(results, tables_dir)
-    from benchmark.leaderboard import REPORTED_AS
+    from benchmark.leaderboard import reported_as
 
     for key, group in group_results(results).items():
         horizons = group[0]["horizons_s"]
@@ -70,6 +70,6 @@ def reproduce(suite: str, base: RunConfig, tables_dir: Path, n_boot: int = 1000)
                 extra += ("\n### Paired differences\n\n" if fmt == "md" else "\n") + render_comparisons(
                     comparisons, horizons, fmt, cap)
             if suite == "table3":
-                extra += "\n" + reported_ablations(REPORTED_AS.get(key[0], ("", ""))[0], fmt)
+                extra += "\n" + reported_ablations((reported_as(key[0])[0] or ""), fmt)
             path.write_text(path.read_text() + extra)
     return written

@@ -260,6 +260,10 @@ def check_adapter(cls, data_dir, options: dict | None = None, protocol: Protocol
         f"{name}: option_names must be a tuple of strings, got {cls.option_names!r}"
     for flag in ("available", "needs_data_dir", "allow_unusable_recordings", "prewindowed"):
         assert isinstance(getattr(cls, flag), bool), f"{name}: {flag} must be True or False"
+    reported = cls.reported_as
+    assert reported is None or (isinstance(reported, tuple) and len(reported) == 2
+                                and all(isinstance(v, str) for v in reported)), \
+        f"{name}: reported_as must be None or (paper dataset name, row label), got {reported!r}"
     adapter = cls()
     options = dict(options or {})
     if not adapter.available:

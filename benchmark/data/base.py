@@ -39,6 +39,10 @@ class DatasetAdapter(ABC):
     """True when recordings that yield no sample are expected (short scenes by design): the runner
     then warns about them instead of refusing the data (unless no recording yields a sample)."""
     prewindowed: bool = False
+    reported_as: tuple[str, str] | None = None
+    """(dataset name in the BAT paper's tables, leaderboards/reported/bat2024_*.csv; label of those
+    rows) when this dataset's leaderboards show the paper's reported numbers beside the measured
+    ones, e.g. ("NGSIM", "reported on NGSIM") for data that stands in for NGSIM; None shows none."""
     """True when the files hold windowed samples, not tracks (the CS-LSTM .mat layouts): the core
     then reads them only through `index`, since `load` cannot give a track table."""
 

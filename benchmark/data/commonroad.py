@@ -400,6 +400,7 @@ class CommonRoadAdapter(DatasetAdapter):
     description = "CommonRoad XML scenarios (e.g. NGSIM US-101 2018b), overlapping scenes merged"
     version = "2"
     option_names = ()
+    reported_as = ("NGSIM", "reported on NGSIM")      # e.g. the NGSIM US-101 scenes of CommonRoad
 
     def files(self, data_dir, options):
         root = require_dir(data_dir)

@@ -283,6 +283,7 @@ class HighDAdapter(DatasetAdapter):
     description = "highD German motorway drone data (NN_tracks.csv + metadata), resampled to 10 Hz"
     version = "1"
     option_names = ("recordings",)
+    reported_as = ("HighD", "reported")
 
     def files(self, data_dir, options):
         return [p for group in recording_files(data_dir, options, "highD") for p in group[1:]]

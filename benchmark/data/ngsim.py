@@ -138,6 +138,7 @@ class NgsimAdapter(DatasetAdapter):
     description = "NGSIM US-101 and I-80: original trajectories-*.txt, CS-LSTM renamed files, CSV export"
     version = "1"
     option_names = ("location",)
+    reported_as = ("NGSIM", "reported")
 
     def files(self, data_dir, options):
         root = require_dir(data_dir)

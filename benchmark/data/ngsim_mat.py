@@ -469,6 +469,7 @@ class NgsimMatAdapter(DatasetAdapter):
     version = "1"
     option_names = ("location",)
     prewindowed = True
+    reported_as = ("NGSIM", "reported")
 
     def files(self, data_dir, options):
         root = require_dir(data_dir)

@@ -127,6 +127,7 @@ class RoundAdapter(DatasetAdapter):
     description = "rounD roundabout drone data (NN_tracks.csv + metadata), motor vehicles, 10 Hz, no lanes"
     version = "1"
     option_names = ("recordings",)
+    reported_as = ("RounD", "reported")
 
     def files(self, data_dir, options):
         return [p for group in recording_files(data_dir, options, "rounD") for p in group[1:]]

@@ -689,6 +689,7 @@ class SimUs101Adapter(DatasetAdapter):
     version = "2"
     needs_data_dir = False
     option_names = ("minutes", "seed", "noise")
+    reported_as = ("NGSIM", "reported on NGSIM")      # a US-101-like stand-in for NGSIM
 
     def files(self, data_dir, options):
         directory = self._ensure_simulated(data_dir, options, progress=True)
