@@ -89,7 +89,7 @@ def check_rule(hp: dict) -> None:
 
 def evaluation(predictor, state: ConvergeState, val, hp: dict, run, lr: float) -> None:
     """Score the validation subsample, update the phase's best, the curve and the stop reason."""
-    from benchmark.training import _cpu_copy
+    from benchmark.checkpoints import cpu_copy as _cpu_copy
 
     val_loss = predictor.evaluate_loss(val, state.phase, hp["batch_size"], hp["max_val_batches"])
     if not math.isfinite(val_loss):
@@ -161,7 +161,7 @@ def fit_converge(predictor, train, val, hp: dict, optimizer, scheduler, run, che
             checkpoint(state)
     bar.close()
     if run.best_network is None:            # stopped right after a phase switch: keep the last weights
-        from benchmark.training import _cpu_copy
+        from benchmark.checkpoints import cpu_copy as _cpu_copy
 
         run.best_network = _cpu_copy(predictor.network.state_dict())
         state.best_step = state.step

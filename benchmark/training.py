@@ -8,7 +8,7 @@ for every model so that their numbers are comparable:
   `epochs`; Adam; gradient-norm clipping; optional cosine-warm-restarts scheduler;
 - validation after every epoch; the returned network is the best validation epoch of the LAST
   phase (MSE and NLL values are not comparable, so the selection restarts when the phase changes);
-- a checkpoint after every epoch under `context.workdir`, from which an interrupted run resumes
+- a checkpoint (benchmark.checkpoints) after every epoch under `context.workdir`, from which an interrupted run resumes
   and ends bit-identical to an uninterrupted one (epoch shuffles are derived from (seed, epoch),
   and the torch RNG state is checkpointed);
 - `train_fraction` (a seeded random subset of the training samples), tqdm progress, device.
@@ -19,13 +19,10 @@ Positions are metres in the Batch frame; NLL values are nats with densities in m
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 import time
 from dataclasses import dataclass, field
 from itertools import islice
-from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
@@ -35,9 +32,9 @@ from torch.nn import functional as F
 from tqdm.auto import tqdm
 
 from benchmark import converge
+from benchmark.checkpoints import TrainingCheckpoint, cpu_copy
 from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet, random_fraction
 from benchmark.errors import BenchError
-from benchmark.files import atomic_write
 
 PHASES = ("mse", "nll")
 PROFILES = ("quick", "paper", "converge")
@@ -334,14 +331,13 @@ class TorchPredictor(Predictor):
         optimizer = torch.optim.Adam(self.network.parameters(), lr=hp["lr"])
         scheduler = _make_scheduler(optimizer, hp)
         run = _RunState(best_loss=math.inf, best_phase=None, best_network=None)
-        path, fingerprint = self._checkpoint_path(), self._fingerprint(hp, train, val)
+        checkpoint = TrainingCheckpoint.for_fit(self, hp, len(train), len(val))
         if self.context.profile == "converge":
-            return self._fit_converge(hp, train, val, optimizer, scheduler, run, path, fingerprint)
-        start = self._resume(path, fingerprint, optimizer, scheduler, run)
+            return self._fit_converge(hp, train, val, optimizer, scheduler, run, checkpoint)
+        start = self._resume(checkpoint, optimizer, scheduler, run)
         for epoch in range(start, hp["epochs"]):
             self._run_epoch(epoch, hp, train, val, optimizer, scheduler, run)
-            if path is not None:
-                self._write_checkpoint(path, fingerprint, epoch + 1, optimizer, scheduler, run)
+            checkpoint.write(self.network, optimizer, scheduler, run, self.history, epoch + 1)
         self.network.load_state_dict(run.best_network)
         self.best_epoch = run.best_epoch
         self._report = {"profile": self.context.profile, "stop_reason": "fixed schedule",
@@ -350,16 +346,15 @@ class TorchPredictor(Predictor):
                         "best_epoch": self.best_epoch, "train_samples": len(train), "curve": self.history}
         return self
 
-    def _fit_converge(self, hp, train, val, optimizer, scheduler, run, path, fingerprint) -> TorchPredictor:
-        run.state = self._resume_converge(path, fingerprint, optimizer, scheduler, run)
+    def _fit_converge(self, hp, train, val, optimizer, scheduler, run, checkpoint) -> TorchPredictor:
+        run.state = self._resume_converge(checkpoint, optimizer, scheduler, run)
 
-        def checkpoint(state):
-            if path is not None:
-                self._write_checkpoint(path, fingerprint, state.epoch, optimizer, scheduler, run,
-                                       converge_state=state.to_dict())
+        def save(state):
+            checkpoint.write(self.network, optimizer, scheduler, run, self.history, state.epoch,
+                             converge_state=state.to_dict())
 
-        state = converge.fit_converge(self, train, val, hp, optimizer, scheduler, run, checkpoint)
-        checkpoint(state)
+        state = converge.fit_converge(self, train, val, hp, optimizer, scheduler, run, save)
+        save(state)
         self.network.load_state_dict(run.best_network)
         self.best_epoch = state.best_step
         self.history = state.curve
@@ -380,7 +375,7 @@ class TorchPredictor(Predictor):
         val_loss = self.evaluate_loss(val, phase, hp["batch_size"], hp["max_val_batches"])
         if phase != run.best_phase or val_loss < run.best_loss:
             run.best_loss, run.best_phase, run.best_epoch = val_loss, phase, epoch + 1
-            run.best_network = _cpu_copy(self.network.state_dict())
+            run.best_network = cpu_copy(self.network.state_dict())
         self.history.append({
             "epoch": epoch + 1, "phase": phase, "train_loss": train_loss, "val_loss": val_loss,
             "steps": _batch_count(len(train), hp["batch_size"], hp["max_train_batches"]),
@@ -437,67 +432,26 @@ class TorchPredictor(Predictor):
             count += len(batch)
         return total / count
 
-    # -- checkpoints --------------------------------------------------------------------------
+    # -- checkpoints (benchmark.checkpoints) ---------------------------------------------------
 
-    def _checkpoint_path(self) -> Path | None:
-        if self.context.workdir is None:
-            return None
-        return Path(self.context.workdir) / f"{self.name}-train-checkpoint.pt"
-
-    def _fingerprint(self, hp: dict, train: SampleSet, val: SampleSet) -> str:
-        """A digest of everything that must match for a checkpoint to be resumed."""
-        config = {"model": self.name, "hp": hp, "options": self.context.options,
-                  "seed": self.context.seed, "fraction": self.context.train_fraction,
-                  "n_train": len(train), "n_val": len(val), "protocol": repr(self.context.protocol)}
-        return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
-
-    def _write_checkpoint(self, path, fingerprint, epochs_done, optimizer, scheduler, run,
-                          converge_state: dict | None = None) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        blob = {
-            "fingerprint": fingerprint, "epochs_done": epochs_done,
-            "network": _cpu_copy(self.network.state_dict()), "optimizer": optimizer.state_dict(),
-            "scheduler": None if scheduler is None else scheduler.state_dict(),
-            "best_loss": run.best_loss, "best_phase": run.best_phase, "best_epoch": run.best_epoch,
-            "best_network": run.best_network, "history": self.history,
-            "torch_rng": torch.get_rng_state(),
-            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-            "converge_state": converge_state,
-        }
-        with atomic_write(path) as fh:     # a kill leaves the previous checkpoint or the new one
-            torch.save(blob, fh)
-
-    def _resume(self, path, fingerprint, optimizer, scheduler, run) -> int:
+    def _resume(self, checkpoint: TrainingCheckpoint, optimizer, scheduler, run) -> int:
         """Restore a checkpoint if one exists; returns the number of epochs already done."""
         self.history, self.resumed_from_epoch, self._resumed_converge_state = [], 0, None
-        if path is None or not path.exists():
+        blob = checkpoint.restore(self.network, optimizer, scheduler, run)
+        if blob is None:
             return 0
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-        if blob.get("fingerprint") != fingerprint:
-            raise BenchError(f"{path}: this checkpoint belongs to a different run configuration "
-                             f"(model, hyper-parameters, data, seed); delete it, use another workdir, "
-                             "or rerun with --force")
-        self.network.load_state_dict(blob["network"])
-        optimizer.load_state_dict(blob["optimizer"])
-        if scheduler is not None:
-            scheduler.load_state_dict(blob["scheduler"])
-        run.best_loss, run.best_phase = blob["best_loss"], blob["best_phase"]
-        run.best_epoch, run.best_network = blob["best_epoch"], blob["best_network"]
         self.history = list(blob["history"])
-        torch.set_rng_state(blob["torch_rng"])
-        if blob["cuda_rng"] and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(blob["cuda_rng"])
         self.resumed_from_epoch = blob["epochs_done"]
         self._resumed_converge_state = blob.get("converge_state")
         return blob["epochs_done"]
 
-    def _resume_converge(self, path, fingerprint, optimizer, scheduler, run):
+    def _resume_converge(self, checkpoint: TrainingCheckpoint, optimizer, scheduler, run):
         """The ConvergeState of a matching checkpoint (network, optimiser, RNG restored), or None."""
-        self._resume(path, fingerprint, optimizer, scheduler, run)
+        self._resume(checkpoint, optimizer, scheduler, run)
         blob = self._resumed_converge_state
         if blob is None:
             if self.resumed_from_epoch:
-                raise BenchError(f"{path}: this checkpoint was not written by a converge run; delete it "
+                raise BenchError(f"{checkpoint.path}: this checkpoint was not written by a converge run; delete it "
                                  "or rerun with --force")
             return None
         state = converge.restore(blob)
@@ -518,7 +472,7 @@ class TorchPredictor(Predictor):
     def get_state(self) -> dict:
         if self.network is None:
             raise BenchError(f"model '{self.name}' has no trained network to save")
-        return {"network": _cpu_copy(self.network.state_dict()), "best_epoch": self.best_epoch,
+        return {"network": cpu_copy(self.network.state_dict()), "best_epoch": self.best_epoch,
                 "history": self.history}
 
     def set_state(self, state: dict) -> None:
@@ -553,10 +507,6 @@ def net_output_to_prediction(out: NetOutput) -> Prediction:
         lat_probs=softmax(out.lat_logits), lon_probs=softmax(out.lon_logits),
         mode_maneuvers=None if out.mode_maneuvers is None else out.mode_maneuvers.cpu().numpy(),
         extras={k: v.detach().cpu().numpy() for k, v in out.extras.items()})
-
-
-def _cpu_copy(state_dict: dict) -> dict:
-    return {k: v.detach().to("cpu", copy=True) for k, v in state_dict.items()}
 
 
 def _batch_count(n_samples: int, batch_size: int, cap: int | None) -> int:

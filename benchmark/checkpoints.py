@@ -1,0 +1,83 @@
+"""Training checkpoints of a `TorchPredictor`: written after every epoch (every evaluation under
+the converge profile) under `context.workdir`, read back to resume an interrupted fit so that it
+ends bit-identical to an uninterrupted one.
+
+A checkpoint holds the network, optimiser and scheduler states, the best-epoch bookkeeping, the
+curve so far and the torch RNG states, keyed by a fingerprint of everything that must match for
+resuming to be valid (model, hyper-parameters, options, seed, data sizes, protocol).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from benchmark.errors import BenchError
+from benchmark.files import atomic_write
+
+
+def cpu_copy(state_dict: dict) -> dict:
+    """A state dict's tensors copied to the CPU (detached)."""
+    return {k: v.detach().to("cpu", copy=True) for k, v in state_dict.items()}
+
+
+@dataclass(frozen=True)
+class TrainingCheckpoint:
+    """Where one fit's checkpoint lives (None: no workdir, nothing is written) and its fingerprint."""
+
+    path: Path | None
+    fingerprint: str
+
+    @classmethod
+    def for_fit(cls, model, hp: dict, n_train: int, n_val: int) -> TrainingCheckpoint:
+        context = model.context
+        path = None if context.workdir is None else Path(context.workdir) / f"{model.name}-train-checkpoint.pt"
+        config = {"model": model.name, "hp": hp, "options": context.options,
+                  "seed": context.seed, "fraction": context.train_fraction,
+                  "n_train": n_train, "n_val": n_val, "protocol": repr(context.protocol)}
+        digest = hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
+        return cls(path, digest)
+
+    def write(self, network, optimizer, scheduler, run, history: list, epochs_done: int,
+              converge_state: dict | None = None) -> None:
+        """Store the training state atomically (a kill leaves the previous checkpoint or this one)."""
+        if self.path is None:
+            return
+        blob = {
+            "fingerprint": self.fingerprint, "epochs_done": epochs_done,
+            "network": cpu_copy(network.state_dict()), "optimizer": optimizer.state_dict(),
+            "scheduler": None if scheduler is None else scheduler.state_dict(),
+            "best_loss": run.best_loss, "best_phase": run.best_phase, "best_epoch": run.best_epoch,
+            "best_network": run.best_network, "history": history,
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            "converge_state": converge_state,
+        }
+        with atomic_write(self.path) as fh:
+            torch.save(blob, fh)
+
+    def restore(self, network, optimizer, scheduler, run) -> dict | None:
+        """Load a matching checkpoint into the network, optimiser, scheduler, `run` and the torch
+        RNG; returns it (for "epochs_done", "history", "converge_state"), or None if there is none.
+        BenchError if it belongs to another run configuration."""
+        if self.path is None or not self.path.exists():
+            return None
+        blob = torch.load(self.path, map_location="cpu", weights_only=True)
+        if blob.get("fingerprint") != self.fingerprint:
+            raise BenchError(f"{self.path}: this checkpoint belongs to a different run configuration "
+                             f"(model, hyper-parameters, data, seed); delete it, use another workdir, "
+                             "or rerun with --force")
+        network.load_state_dict(blob["network"])
+        optimizer.load_state_dict(blob["optimizer"])
+        if scheduler is not None:
+            scheduler.load_state_dict(blob["scheduler"])
+        run.best_loss, run.best_phase = blob["best_loss"], blob["best_phase"]
+        run.best_epoch, run.best_network = blob["best_epoch"], blob["best_network"]
+        torch.set_rng_state(blob["torch_rng"])
+        if blob["cuda_rng"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(blob["cuda_rng"])
+        return blob
