@@ -231,26 +231,40 @@ def cmd_data(args):
             print(path)
 
 
+def parent_parsers(protocol_default: str = "deo2018") -> dict[str, argparse.ArgumentParser]:
+    """The options several commands share, declared once: 'data' (which dataset, where, --set,
+    --no-progress), 'protocol', 'training' (seed, profile, device). New parsers on every call:
+    subcommands share argparse actions with their parents, so a changed default would leak."""
+    data = argparse.ArgumentParser(add_help=False)
+    data.add_argument("--dataset", default=DEFAULT_DATASET)
+    data.add_argument("--data-dir")
+    data.add_argument("--set", action="append", metavar="KEY=VALUE",
+                      help="protocol field, dataset option, or MODEL.option (repeatable)")
+    data.add_argument("--no-progress", action="store_true")
+    protocol = argparse.ArgumentParser(add_help=False)
+    protocol.add_argument("--protocol", default=protocol_default)
+    training = argparse.ArgumentParser(add_help=False)
+    training.add_argument("--seed", type=int, default=0)
+    training.add_argument("--profile", choices=("quick", "paper", "converge"), default="quick")
+    training.add_argument("--device", default="cpu")
+    return {"data": data, "protocol": protocol, "training": training}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bench", description="BAT-Bench: highway trajectory prediction benchmark")
     sub = p.add_subparsers(dest="cmd", required=True)
 
-    r = sub.add_parser("run", help="train and evaluate models, print paper-style tables")
+    def experiment(protocol_default="deo2018"):
+        shared = parent_parsers(protocol_default)
+        return [shared["data"], shared["protocol"], shared["training"]]
+
+    r = sub.add_parser("run", help="train and evaluate models, print paper-style tables", parents=experiment())
     r.add_argument("--models", help="comma-separated model names (default: every registered model)")
-    r.add_argument("--dataset", default=DEFAULT_DATASET)
-    r.add_argument("--data-dir")
-    r.add_argument("--protocol", default="deo2018")
-    r.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="protocol field, dataset option, or MODEL.option (repeatable)")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--profile", choices=("quick", "paper", "converge"), default="quick")
-    r.add_argument("--device", default="cpu")
     r.add_argument("--out", default="runs")
     r.add_argument("--train-fraction", type=float, default=1.0)
     r.add_argument("--bootstrap", type=int, default=200, help="bootstrap resamples for the 95%% interval")
     r.add_argument("--rebuild-cache", action="store_true")
     r.add_argument("--force", action="store_true", help="redo models whose results already exist")
-    r.add_argument("--no-progress", action="store_true")
     r.set_defaults(func=cmd_run)
 
     ls = sub.add_parser("list", help="list registered models, datasets or protocols")
@@ -273,19 +287,11 @@ def build_parser() -> argparse.ArgumentParser:
     rs.add_argument("--bootstrap", type=int, default=200)
     rs.set_defaults(func=cmd_rescore)
 
-    rp = sub.add_parser("reproduce", help="the BAT paper's experiment suites")
+    rp = sub.add_parser("reproduce", help="the BAT paper's experiment suites", parents=experiment("bat2024"))
     rp.add_argument("suite", help="table1 | table2 | table3 | threshold | fraction")
-    rp.add_argument("--dataset", default=DEFAULT_DATASET)
-    rp.add_argument("--data-dir")
-    rp.add_argument("--protocol", default="bat2024")
-    rp.add_argument("--set", action="append", metavar="KEY=VALUE")
-    rp.add_argument("--seed", type=int, default=0)
-    rp.add_argument("--profile", choices=("quick", "paper", "converge"), default="quick")
-    rp.add_argument("--device", default="cpu")
     rp.add_argument("--out", help="results directory (default runs/reproduce-SUITE)")
     rp.add_argument("--tables", help="tables directory (default leaderboards/reproduce/SUITE)")
     rp.add_argument("--bootstrap", type=int, default=1000)
-    rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=cmd_reproduce)
 
     pl = sub.add_parser("plot", help="figures: rmse | curves | heatmap | attention | threshold (PNG and PDF)")
@@ -311,19 +317,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--minutes", type=float, default=None)
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--no-progress", action="store_true")
-    ex = dsub.add_parser("export", help="write the windowed data in another tool's format")
-    ex.add_argument("--dataset", default=DEFAULT_DATASET)
-    ex.add_argument("--data-dir")
+    ex = dsub.add_parser("export", help="write the windowed data in another tool's format",
+                         parents=[parent_parsers()["data"], parent_parsers()["protocol"]])
     ex.add_argument("--format", choices=("cslstm-mat",), required=True)
-    ex.add_argument("--protocol", default="deo2018")
-    ex.add_argument("--set", action="append", metavar="KEY=VALUE")
     ex.add_argument("--out", required=True)
-    ex.add_argument("--no-progress", action="store_true")
-    st = dsub.add_parser("stats", help="dataset report")
-    st.add_argument("--dataset", default=DEFAULT_DATASET)
-    st.add_argument("--data-dir")
-    st.add_argument("--set", action="append", metavar="KEY=VALUE")
-    st.add_argument("--no-progress", action="store_true")
+    dsub.add_parser("stats", help="dataset report", parents=[parent_parsers()["data"]])
     cp = dsub.add_parser("compare", help="distributions that matter for prediction, dataset A against a reference B")
     cp.add_argument("--dataset", default=DEFAULT_DATASET)
     cp.add_argument("--data-dir")
