@@ -42,7 +42,7 @@ def cmd_run(args):
     from benchmark.runner import RunConfig, run
 
     check_device(args.device)
-    models = [m for m in args.models.split(",") if m] if args.models else registry.names("model")
+    models = [m for m in args.models.split(",") if m] if args.models else registry.default_models()
     cfg = RunConfig(models=models, dataset=args.dataset, data_dir=args.data_dir, protocol=args.protocol,
                     sets=parse_sets(args.set), seed=args.seed, profile=args.profile, device=args.device,
                     out=Path(args.out), rebuild_cache=args.rebuild_cache, progress=not args.no_progress,
@@ -53,6 +53,15 @@ def cmd_run(args):
         print("note: profile 'quick' gives every neural model the same 320-step smoke-test budget; they are far "
               "from converged. Compare architectures with --profile converge.")
     print(f"results written under {cfg.out}/")
+
+
+def cmd_sweep(args):
+    from benchmark.sweep import run_sweep, sweep_from_args
+
+    if args.device:
+        check_device(args.device)
+    sweep, dry_run = sweep_from_args(args)
+    run_sweep(sweep, dry_run=dry_run, progress=not args.no_progress)
 
 
 def cmd_list(args):
@@ -83,7 +92,7 @@ def cmd_leaderboard(args):
     results = load_results(runs)
     if not results:
         raise no_results(runs)
-    for path in write_leaderboards(results, Path(args.out)):
+    for path in write_leaderboards(results, Path(args.out), reference=args.reference, n_boot=args.bootstrap):
         print(path)
 
 
@@ -186,14 +195,9 @@ def cmd_plot(args):
 def cmd_perf(args):
     from benchmark.perf import run_perf
 
-    for fig in run_perf(rows=args.rows, only=args.only):
-        if args.json:
-            print(json.dumps(fig), flush=True)
-        else:
-            extra = ""
-            if fig.get("ratio") is not None:
-                extra = f"  (baseline {fig['baseline']:.4g}, ratio {fig['ratio']:.1f}x)"
-            print(f"{fig['name']}: {fig['value']:.4g} {fig['unit']}{extra}", flush=True)
+    check_device(args.device)
+    for fig in run_perf(rows=args.rows, only=args.only, device=args.device):
+        print(json.dumps(fig.to_dict()) if args.json else fig.text(), flush=True)
 
 
 def cmd_data(args):
@@ -267,6 +271,31 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="redo models whose results already exist")
     r.set_defaults(func=cmd_run)
 
+    sw = sub.add_parser("sweep", help="a grid of runs (models x datasets x seeds x settings), locally or on Ray")
+    sw.add_argument("file", nargs="?", help="a TOML sweep file (else the grid from the options below)")
+    sw.add_argument("--models", help="comma-separated model names")
+    sw.add_argument("--datasets", help="comma-separated dataset names (default sim-us101)")
+    sw.add_argument("--data-dir", help="raw data directory (one dataset only)")
+    sw.add_argument("--seeds", help="e.g. 0-4 or 0,1,2 (default 0)")
+    sw.add_argument("--set", action="append", metavar="KEY=VALUE", help="a setting of every cell (repeatable)")
+    sw.add_argument("--set-grid", action="append", metavar="KEY=V1,V2",
+                    help="a setting swept over its values (repeatable; cells are the product)")
+    sw.add_argument("--protocol")
+    sw.add_argument("--profile")
+    sw.add_argument("--device")
+    sw.add_argument("--train-fraction", type=float)
+    sw.add_argument("--out", help="results directory (default runs, or the file's `out`)")
+    sw.add_argument("--bootstrap", type=int, help="bootstrap resamples for each result's 95%% interval")
+    sw.add_argument("--executor", choices=("local", "ray"), help="local process pool (default) or Ray")
+    sw.add_argument("--workers", type=int, help="local worker processes (default 1)")
+    sw.add_argument("--address", help="Ray cluster: auto or ray://HOST:PORT (default: a local Ray)")
+    sw.add_argument("--cache-dir", help="index and checkpoint cache, on storage that every Ray node sees")
+    sw.add_argument("--cpus-per-cell", type=int, help="Ray CPUs per cell (default 1 for quick, 2 otherwise)")
+    sw.add_argument("--logs", help="per-cell log files (default OUT/logs)")
+    sw.add_argument("--dry-run", action="store_true", help="list the cells, which are done, and cost estimates")
+    sw.add_argument("--no-progress", action="store_true")
+    sw.set_defaults(func=cmd_sweep)
+
     ls = sub.add_parser("list", help="list registered models, datasets or protocols")
     ls.add_argument("kind", choices=("models", "datasets", "protocols"))
     ls.set_defaults(func=cmd_list)
@@ -275,6 +304,10 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--runs", default="leaderboards/runs",
                     help="stored results (default: the committed ones, re-rendered in place)")
     lb.add_argument("--out", default="leaderboards")
+    lb.add_argument("--reference", metavar="MODEL",
+                    help="add a paired comparison of every model against MODEL, per horizon")
+    lb.add_argument("--bootstrap", type=int, default=1000,
+                    help="bootstrap draws for intervals over seeds and for paired comparisons")
     lb.set_defaults(func=cmd_leaderboard)
 
     au = sub.add_parser("audit", help="re-score stored predictions under each evaluation convention")
@@ -307,7 +340,9 @@ def build_parser() -> argparse.ArgumentParser:
     pf = sub.add_parser("perf", help="performance figures, one per line")
     pf.add_argument("--json", action="store_true")
     pf.add_argument("--rows", type=int, default=1_000_000, help="raw rows of the generated indexing input")
-    pf.add_argument("--only", help="comma-separated figure groups (core, immkf, graph, neural, bat)")
+    pf.add_argument("--only", help="comma-separated figure groups: entry-point names of the bench.perf group "
+                                   "(built in: core, immkf, neural, graph, bat)")
+    pf.add_argument("--device", default="cpu", help="torch device of the model groups: cpu | cuda[:N]")
     pf.set_defaults(func=cmd_perf)
 
     d = sub.add_parser("data", help="dataset tools")

@@ -208,8 +208,12 @@ class Predictor(ABC):
 
     name: str = "?"
     description: str = ""
+    # part of every result's configuration key: bump it when a change to the model moves its numbers
+    version: str = "1"
     # options that make the model small and fast enough for the registry-driven test
     tiny_options: dict = {}
+    # True: trained by a plain `bench run` (no --models); ablations and variants leave it False
+    in_default_run: bool = False
 
     def __init__(self, context: FitContext):
         self.context = context
