@@ -33,7 +33,7 @@ def code_identity(model_cls, adapter) -> dict:
     """The versions of the code that produce a result: the core's NUMERICS_VERSION, the model's
     and the adapter's own `version` attributes (bumped by hand when their numbers change)."""
     return {"numerics": NUMERICS_VERSION, "model": str(getattr(model_cls, "version", "1")),
-            "adapter": str(getattr(adapter, "version", "1"))}
+            "adapter": str(adapter.version)}
 
 
 def config_key(model, dataset, protocol: dict, profile, seed, data_fingerprint, options, train_fraction,

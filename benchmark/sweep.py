@@ -273,7 +273,7 @@ def plan(sweep: Sweep, dry_run: bool = False) -> list[Plan]:
         cfg = cell.run_config(sweep.out, sweep.n_boot)
         fp_key = (cell.dataset, cell.data_dir, tuple(sorted(data_options.items())))
         if fp_key not in fingerprints:
-            cheap = getattr(adapter, "needs_data_dir", True)
+            cheap = adapter.needs_data_dir
             fingerprints[fp_key] = adapter.fingerprint(cell.data_dir, data_options) if cheap or not dry_run else None
         fingerprint = fingerprints[fp_key]
         if fingerprint is None:

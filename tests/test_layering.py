@@ -13,9 +13,9 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("benchmark", "baselines", "bat")
 CORE = sorted((ROOT / "benchmark").rglob("*.py"))
 MODEL_MODULE = re.compile(r"^(baselines|bat)(\.[A-Za-z_]\w*)*$")
-# Being moved out of the core on other branches (perf figures by entry point, BAT's suites and
-# figures in bat/); the marks go once those land.
-BEING_FIXED = {"benchmark/perf.py", "benchmark/reproduce.py", "benchmark/plots.py"}
+# Being moved out of the core on another branch (BAT's suites and figures into bat/); the marks
+# go once that lands. (benchmark/perf.py passes since perf figures come from the bench.perf group.)
+BEING_FIXED = {"benchmark/reproduce.py", "benchmark/plots.py"}
 
 
 def package_sources():
