@@ -1,4 +1,5 @@
-"""Train and evaluate registered models on one dataset under one protocol.
+"""Train and evaluate registered models on one dataset under one protocol, or train on one
+dataset and score on another (`RunConfig.train_dataset`; see benchmark.transfer).
 
 Each finished model's result is written at once (atomically), so an interrupted run keeps what it
 had finished; a rerun with the same configuration reuses those results unless `force`.
@@ -8,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -31,6 +33,7 @@ from benchmark.results import (
     write_json,
 )
 from benchmark.scoring import SampleScores, score_batch, summarise
+from benchmark.storage import check_writable_dir
 from benchmark.windowing import split_sets
 
 EVAL_BATCH = 2048
@@ -52,6 +55,10 @@ class RunConfig:
     train_fraction: float = 1.0
     n_boot: int = 200
     force: bool = False
+    # train on another dataset (its train / val splits), score on `dataset`'s test split
+    train_dataset: str | None = None
+    train_data_dir: str | None = None
+    train_sets: dict = field(default_factory=dict)      # dataset options of train_dataset
 
 
 def sort_overrides(sets: dict, models: list, adapter, protocol):
@@ -113,47 +120,164 @@ def check_usable(tracks, index, meta, protocol, adapter):
         print(f"bench: warning: {source}: {what}; it adds no sample", file=sys.stderr)
 
 
-def prepare(cfg: RunConfig):
-    """(protocol, adapter, dataset options, per-model options, splits, cache meta)."""
+def validate(cfg: RunConfig):
+    """(protocol, adapter, dataset options, per-model options) once every setting of `cfg` is
+    checked; BenchError (one line) for the first bad one. Nothing is loaded or trained before."""
+    if not cfg.models or not all(isinstance(m, str) and m.strip() for m in cfg.models):
+        raise BenchError(f"--models {','.join(cfg.models)!r}: expected one or more comma-separated model names")
+    if len(set(cfg.models)) != len(cfg.models):
+        raise BenchError(f"--models {','.join(cfg.models)}: a model is named twice")
+    classes = {name: registry.model(name) for name in cfg.models}
+    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or not 0 <= cfg.seed < 2 ** 32:
+        raise BenchError(f"--seed {cfg.seed}: expected an integer in 0..{2 ** 32 - 1}")
+    fraction = cfg.train_fraction
+    if not isinstance(fraction, int | float) or not math.isfinite(fraction) or not 0 < fraction <= 1:
+        raise BenchError(f"--train-fraction {fraction}: expected a number in (0, 1]")
+    if isinstance(cfg.n_boot, bool) or not isinstance(cfg.n_boot, int) or cfg.n_boot < 0:
+        raise BenchError(f"--bootstrap {cfg.n_boot}: expected an integer >= 0")
     adapter = registry.dataset(cfg.dataset)
     if not adapter.available:
         raise BenchError(f"dataset '{cfg.dataset}' is not available: {adapter.unavailable_reason}")
-    base = registry.protocol(cfg.protocol)
+    base = registry.protocol(cfg.protocol).validate()
     proto_sets, data_options, model_options = sort_overrides(cfg.sets, cfg.models, adapter, base)
     protocol = with_overrides(base, proto_sets)
-    tracks, index, meta = load_or_build(adapter, cfg.data_dir, data_options, protocol,
+    adapter.check_protocol(protocol)
+    adapter.check_options(data_options)
+    for name, cls in classes.items():
+        cls.check_options(model_options[name])
+    check_writable_dir(cfg.out)
+    return protocol, adapter, data_options, model_options
+
+
+def available_adapter(name: str):
+    adapter = registry.dataset(name)
+    if not adapter.available:
+        raise BenchError(f"dataset '{name}' is not available: {adapter.unavailable_reason}")
+    return adapter
+
+
+def load_splits(name, adapter, data_dir, options, protocol, cfg):
+    """(splits, cache meta) of one dataset under `protocol`; every split must have samples."""
+    tracks, index, meta = load_or_build(adapter, data_dir, options, protocol,
                                         rebuild=cfg.rebuild_cache, progress=cfg.progress)
     check_usable(tracks, index, meta, protocol, adapter)
     splits = split_sets(tracks, index, protocol)
-    for name, split in splits.items():
+    for split_name, split in splits.items():
         if len(split) == 0:
-            raise BenchError(f"dataset '{cfg.dataset}': the {name} split has no samples under {protocol.name}")
+            raise BenchError(f"dataset '{name}': the {split_name} split has no samples under {protocol.name}")
+    return splits, meta
+
+
+def check_train_fraction(cfg: RunConfig, train_split) -> None:
+    kept = int(round(cfg.train_fraction * len(train_split)))
+    if kept < 1:
+        raise BenchError(f"--train-fraction {cfg.train_fraction:g} keeps {kept} of the {len(train_split)} "
+                         f"training samples; the smallest usable fraction here is "
+                         f"{0.5 / len(train_split):.2g}")
+
+
+def prepare(cfg: RunConfig):
+    """(protocol, adapter, dataset options, per-model options, splits, cache meta)."""
+    protocol, adapter, data_options, model_options = validate(cfg)
+    splits, meta = load_splits(cfg.dataset, adapter, cfg.data_dir, data_options, protocol, cfg)
+    check_train_fraction(cfg, splits["train"])
     return protocol, adapter, data_options, model_options, splits, meta
+
+
+@dataclass
+class Prepared:
+    """What `run` needs: the protocol, per-model options and, for training and for testing, the
+    splits, the cache meta and the dataset options (the same objects when not a transfer run)."""
+
+    protocol: object
+    model_options: dict
+    train_splits: dict
+    train_meta: dict
+    train_options: dict
+    splits: dict
+    meta: dict
+    options: dict
+    transfer: bool
+    adapter: object = None
+    train_adapter: object = None
+
+
+def train_dataset_options(sets: dict, adapter, name: str) -> dict:
+    """--train-set pairs: dataset options of the training dataset only."""
+    valid = tuple(adapter.option_names)
+    for key in sets:
+        if key not in valid:
+            raise BenchError(f"--train-set {key}: not a {name} option (valid: {', '.join(valid) or 'none'}); "
+                             "protocol fields and model options go to --set and apply to both datasets")
+    return dict(sets)
+
+
+def prepare_run(cfg: RunConfig) -> Prepared:
+    """Prepared for a plain run, or for a transfer run after checking that the pair is bridgeable
+    (before any data is read or simulated)."""
+    if cfg.train_dataset is None:
+        if cfg.train_data_dir is not None or cfg.train_sets:
+            raise BenchError("--train-data-dir / --train-set need --train-dataset")
+        protocol, adapter, options, model_options, splits, meta = prepare(cfg)
+        return Prepared(protocol, model_options, splits, meta, options, splits, meta, options, False, adapter,
+                        adapter)
+    from benchmark.transfer import check_bridgeable
+
+    protocol, test_adapter, options, model_options = validate(cfg)
+    train_adapter = available_adapter(cfg.train_dataset)
+    train_options = train_dataset_options(cfg.train_sets, train_adapter, cfg.train_dataset)
+    train_adapter.check_options(train_options)
+    check_bridgeable(protocol, (cfg.train_dataset, train_adapter, cfg.train_data_dir, train_options),
+                     (cfg.dataset, test_adapter, cfg.data_dir, options))
+    train_adapter.check_protocol(protocol)
+    train_splits, train_meta = load_splits(cfg.train_dataset, train_adapter, cfg.train_data_dir, train_options,
+                                           protocol, cfg)
+    check_train_fraction(cfg, train_splits["train"])
+    splits, meta = load_splits(cfg.dataset, test_adapter, cfg.data_dir, options, protocol, cfg)
+    same = cfg.train_dataset == cfg.dataset and train_meta["fingerprint"] == meta["fingerprint"]
+    if same:
+        print(f"note: the training and test data are the same ({cfg.dataset}, fingerprint {meta['fingerprint']}): "
+              "a plain run")
+    return Prepared(protocol, model_options, train_splits, train_meta, train_options, splits, meta, options,
+                    not same, test_adapter, train_adapter)
 
 
 def run(cfg: RunConfig) -> list[dict]:
     """Fit and score every model of `cfg`; return the result dicts (also written under cfg.out)."""
     for name in cfg.models:
         registry.model(name)                      # fail on a bad name before any work
-    protocol, adapter, data_options, model_options, splits, meta = prepare(cfg)
+    prep = prepare_run(cfg)
+    protocol = prep.protocol
     results = []
     for name in cfg.models:
-        key, path = planned(cfg, name, protocol, adapter, meta["fingerprint"], model_options[name])
+        key, path = planned(cfg, name, protocol, prep.adapter, prep.meta["fingerprint"], prep.model_options[name],
+                            prep)
         old = finished(path, key)
         if old is not None and not cfg.force:
             print(f"{name}: reusing {path} (same configuration and code; --force to redo)")
             results.append(old)
             continue
-        results.append(run_model(cfg, name, protocol, model_options[name], splits, meta, key, path))
+        results.append(run_model(cfg, name, prep, key, path))
     return results
 
 
-def planned(cfg: RunConfig, name: str, protocol, adapter, fingerprint: str, options: dict) -> tuple[str, Path]:
-    """(configuration key, result path) of model `name` in `cfg`: what `run` writes and checks."""
-    key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, fingerprint, options,
-                     cfg.train_fraction, code_identity(registry.model(name), adapter))
+def planned(cfg: RunConfig, name: str, protocol, adapter, fingerprint: str, options: dict,
+            prep: Prepared | None = None) -> tuple[str, Path]:
+    """(configuration key, result path) of model `name` in `cfg`: what `run` writes and checks. For a
+    transfer run (`prep.transfer`), both datasets, both fingerprints and both adapters' code are in the
+    key, and the training dataset in the file name."""
+    code = code_identity(registry.model(name), adapter)
     draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(), "profile": cfg.profile,
              "seed": cfg.seed, "variant": variant_label(options, cfg.train_fraction)}
+    if prep is None or not prep.transfer:
+        key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, fingerprint, options,
+                         cfg.train_fraction, code)
+        return key, result_path(cfg.out, draft)
+    train_fp = prep.train_meta["fingerprint"]
+    code = code | {"train_adapter": str(getattr(prep.train_adapter, "version", "1"))}
+    key = config_key(name, [cfg.train_dataset, cfg.dataset], protocol.to_dict(), cfg.profile, cfg.seed,
+                     [train_fp, fingerprint], options, cfg.train_fraction, code)
+    draft |= {"train_dataset": cfg.train_dataset, "train_data_fingerprint": train_fp}
     return key, result_path(cfg.out, draft)
 
 
@@ -180,9 +304,21 @@ def with_row_features(predictor, splits: dict, protocol, meta: dict, cfg) -> dic
     return {name: split.with_row_features(features) for name, split in splits.items()}
 
 
-def run_model(cfg, name, protocol, options, splits, meta, key, path) -> dict:
+def training_key(cfg: RunConfig, name: str, prep: Prepared) -> str:
+    """The configuration key of the training side of one model (the key of the plain run on the
+    training dataset): it names the checkpoint directory, so a model trained on A is trained once,
+    whether it is then scored on A or on another dataset (or probed by `bench analyze`)."""
+    return config_key(name, cfg.train_dataset if prep.transfer else cfg.dataset, prep.protocol.to_dict(),
+                      cfg.profile, cfg.seed, prep.train_meta["fingerprint"], prep.model_options[name],
+                      cfg.train_fraction, code_identity(registry.model(name), prep.train_adapter))
+
+
+def fitted_model(cfg: RunConfig, name: str, prep: Prepared):
+    """(predictor fitted on the training splits, training splits, test-side splits, the training set
+    used, fit seconds); a finished training of the same configuration is resumed, not redone."""
     cls = registry.model(name)
-    workdir = cache_root() / "checkpoints" / f"{name}-{key}"
+    protocol, options = prep.protocol, prep.model_options[name]
+    workdir = cache_root() / "checkpoints" / f"{name}-{training_key(cfg, name, prep)}"
     if cfg.force and workdir.exists():          # --force redoes the training too, not only the scoring
         shutil.rmtree(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -190,11 +326,18 @@ def run_model(cfg, name, protocol, options, splits, meta, key, path) -> dict:
     ctx = FitContext(protocol=protocol, profile=cfg.profile, device=cfg.device, seed=cfg.seed,
                      workdir=workdir, progress=cfg.progress, train_fraction=1.0, options=options)
     predictor = cls(ctx)
-    splits = with_row_features(predictor, splits, protocol, meta, cfg)
-    train = random_fraction(splits["train"], cfg.train_fraction, cfg.seed)
+    train_splits = with_row_features(predictor, prep.train_splits, protocol, prep.train_meta, cfg)
+    splits = with_row_features(predictor, prep.splits, protocol, prep.meta, cfg) if prep.transfer else train_splits
+    train = random_fraction(train_splits["train"], cfg.train_fraction, cfg.seed)
     start = time.perf_counter()
-    predictor.fit(train, splits["val"])
-    train_seconds = time.perf_counter() - start
+    predictor.fit(train, train_splits["val"])
+    return predictor, train_splits, splits, train, time.perf_counter() - start
+
+
+def run_model(cfg, name, prep: Prepared, key, path) -> dict:
+    cls = registry.model(name)
+    protocol, options = prep.protocol, prep.model_options[name]
+    predictor, train_splits, splits, train, train_seconds = fitted_model(cfg, name, prep)
     writer = PredictionWriter(preds_dir(path), len(splits["test"]))
     try:
         scores, eval_seconds = evaluate(predictor, splits["test"], protocol, cfg.progress, writer)
@@ -205,12 +348,14 @@ def run_model(cfg, name, protocol, options, splits, meta, key, path) -> dict:
     result = {
         "kind": "bench-result", "schema": 1, "config_key": key,
         "model": name, "model_description": cls.description, "model_options": options,
+        "model_report": predictor.report(),
         "variant": variant_label(options, cfg.train_fraction),
-        "dataset": cfg.dataset, "data_fingerprint": meta["fingerprint"], "data_dir": cfg.data_dir,
+        "dataset": cfg.dataset, "data_fingerprint": prep.meta["fingerprint"], "data_dir": cfg.data_dir,
         "protocol": protocol.to_dict(), "profile": cfg.profile, "seed": cfg.seed,
         "device": cfg.device, "train_fraction": cfg.train_fraction,
         "horizons_s": protocol.horizons_s,
-        "samples": {s: len(v) for s, v in splits.items()} | {"train_used": len(train)},
+        "samples": {"train": len(train_splits["train"]), "val": len(train_splits["val"]),
+                    "test": len(splits["test"]), "train_used": len(train)},
         "splits": summarise(scores, protocol, n_boot=cfg.n_boot, seed=cfg.seed),
         "train_seconds": round(train_seconds, 3), "eval_seconds": round(eval_seconds, 3),
         "code": code_identity(cls, registry.dataset(cfg.dataset)),
@@ -219,5 +364,10 @@ def run_model(cfg, name, protocol, options, splits, meta, key, path) -> dict:
         "provenance": provenance(),
         "predictions": preds_dir(path).name,
     }
+    if prep.transfer:       # fitted on train_dataset's train / val splits, scored on dataset's test split
+        result["code"]["train_adapter"] = str(getattr(prep.train_adapter, "version", "1"))
+        result |= {"train_dataset": cfg.train_dataset, "train_data_fingerprint": prep.train_meta["fingerprint"],
+                   "train_data_dir": cfg.train_data_dir, "train_data_options": prep.train_options,
+                   "data_options": prep.options}
     write_json(path, result)
     return result

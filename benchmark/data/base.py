@@ -45,6 +45,16 @@ class DatasetAdapter(ABC):
     ones, e.g. ("NGSIM", "reported on NGSIM") for data that stands in for NGSIM; None shows none."""
     """True when the files hold windowed samples, not tracks (the CS-LSTM .mat layouts): the core
     then reads them only through `index`, since `load` cannot give a track table."""
+    has_lanes: bool = True
+    """False when the canonical table has no lane ids (a roundabout): a transfer run refuses a
+    protocol that reads lanes before loading anything (benchmark.transfer)."""
+    rate_hz: float | None = None
+    """Frame rate (Hz) of the canonical table, when the format fixes it; None: see frame_rate_hz."""
+
+    def frame_rate_hz(self, data_dir, options: dict) -> float | None:
+        """The frame rate of the canonical table `load` gives for these files, None if unknown
+        before loading. Default: the class's `rate_hz`."""
+        return self.rate_hz
 
     @abstractmethod
     def files(self, data_dir: Path, options: dict) -> list[Path]:
@@ -63,6 +73,15 @@ class DatasetAdapter(ABC):
         data = self.load(data_dir, options, progress=progress)
         tracks, index = build_index(data, protocol, progress=progress)
         return tracks, index, data.recordings
+
+    def check_protocol(self, protocol) -> None:
+        """BenchError if this dataset cannot be windowed under `protocol` (checked before loading)."""
+        return None
+
+    def check_options(self, options: dict) -> None:
+        """BenchError naming a bad dataset option value (checked before loading); the keys are
+        `option_names` (checked by the runner)."""
+        return None
 
     def fingerprint(self, data_dir: Path, options: dict) -> str:
         """Hash of the adapter version, options and the raw files' names, sizes and contents."""

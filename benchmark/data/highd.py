@@ -284,6 +284,7 @@ class HighDAdapter(DatasetAdapter):
     version = "1"
     option_names = ("recordings",)
     reported_as = ("HighD", "reported")
+    rate_hz = 10.0                 # resampled
 
     def files(self, data_dir, options):
         return [p for group in recording_files(data_dir, options, "highD") for p in group[1:]]

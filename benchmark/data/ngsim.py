@@ -139,6 +139,7 @@ class NgsimAdapter(DatasetAdapter):
     version = "1"
     option_names = ("location",)
     reported_as = ("NGSIM", "reported")
+    rate_hz = 10.0
 
     def files(self, data_dir, options):
         root = require_dir(data_dir)
