@@ -95,7 +95,14 @@ class Prediction:
     extras    dict                optional per-sample arrays: "step_probs" (N, T, K) mode weights per
                                   step (used for NLL when present); "point" (N, T, 2) the model's own
                                   point forecast when it is not one mode (the IMM combined estimate),
-                                  scored under mode selection 'predicted'; "attention" (N, G), ...
+                                  scored under mode selection 'predicted'; "attention" (N, G); a
+                                  polar Gaussian (below), ...
+    A model whose Gaussians live in polar coordinates, rho = |p| and theta = atan2(y, x) of the
+    position p = (x, y) in the Batch frame, returns them as extras "polar_mu" (N, K, T, 2) (rho m,
+    theta rad), "polar_sigma" (N, K, T, 2) (m, rad, > 0) and "polar_rho" (N, K, T) in (-1, 1), and
+    mu as the Cartesian point of each polar mean. The NLL is then scored exactly from the polar
+    density, p(x, y) = p(rho, theta) / rho (`benchmark.scoring.polar_mixture_nll`); sigma and rho
+    are only the linearised Cartesian spread (for plots), never scored.
     """
 
     mu: np.ndarray
@@ -142,7 +149,28 @@ class Prediction:
                 raise PredictionError(f"{name} must be (N, C) rows summing to 1")
         if self.mode_maneuvers is not None:
             _expect(self.mode_maneuvers, (K, 2), "mode_maneuvers")
+        self._validate_polar(N, K, T)
         return self
+
+    def _validate_polar(self, N, K, T):
+        present = [k for k in POLAR_EXTRAS if k in self.extras]
+        if not present:
+            return
+        if len(present) != len(POLAR_EXTRAS):
+            raise PredictionError(f"a polar Gaussian needs all of {', '.join(POLAR_EXTRAS)}; got {', '.join(present)}")
+        mu, sigma, rho = (np.asarray(self.extras[k]) for k in POLAR_EXTRAS)
+        _expect(mu, (N, K, T, 2), "polar_mu")
+        _expect(sigma, (N, K, T, 2), "polar_sigma")
+        _expect(rho, (N, K, T), "polar_rho")
+        if not (np.isfinite(mu).all() and np.isfinite(sigma).all() and np.isfinite(rho).all()):
+            raise PredictionError("the polar Gaussian has non-finite values")
+        if np.any(sigma <= 0) or np.any(np.abs(rho) >= 1):
+            raise PredictionError("polar_sigma must be > 0 and polar_rho in (-1, 1)")
+
+    @property
+    def is_polar(self) -> bool:
+        """True when the Gaussians are polar (extras polar_mu / polar_sigma / polar_rho)."""
+        return all(k in self.extras for k in POLAR_EXTRAS)
 
     @classmethod
     def concatenate(cls, parts: list[Prediction]) -> Prediction:
@@ -153,6 +181,9 @@ class Prediction:
         extras = {k: np.concatenate([p.extras[k] for p in parts]) for k in parts[0].extras}
         return cls(cat("mu"), cat("sigma"), cat("rho"), cat("probs"), cat("lat_probs"),
                    cat("lon_probs"), parts[0].mode_maneuvers, extras)
+
+
+POLAR_EXTRAS = ("polar_mu", "polar_sigma", "polar_rho")
 
 
 def _expect(arr, shape, name):
@@ -208,6 +239,8 @@ class Predictor(ABC):
 
     name: str = "?"
     description: str = ""
+    # bump to stop stored results and checkpoints of an older implementation being reused ("" = none)
+    version: str = ""
     # options that make the model small and fast enough for the registry-driven test
     tiny_options: dict = {}
 

@@ -4,7 +4,8 @@
 Layout of `<result>.preds/`: ids (N, 3) int64; lat, lon (N,) int64; subset (N,) int8;
 fut (N, T, 2), fut_mask (N, T); hist (N, H, 2); nbr_pos (N, G, 2) neighbour positions at t and
 nbr_mask (N, G); mu, sigma (N, K, T, 2), rho (N, K, T), probs (N, K) float32; optional
-lat_probs, lon_probs, step_probs, point, attention; mode_maneuvers (K, 2). Arrays are streamed to
+lat_probs, lon_probs, step_probs, point, attention, polar_mu, polar_sigma, polar_rho; mode_maneuvers
+(K, 2). Arrays are streamed to
 memory-mapped files batch by batch and the directory is renamed into place when complete.
 """
 
@@ -19,7 +20,7 @@ import numpy as np
 from benchmark.contracts import Batch, Prediction
 
 OPTIONAL = ("lat_probs", "lon_probs")
-EXTRAS = ("step_probs", "point", "attention")
+EXTRAS = ("step_probs", "point", "attention", "polar_mu", "polar_sigma", "polar_rho")
 
 
 def preds_dir(result_json: Path) -> Path:

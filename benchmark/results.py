@@ -32,9 +32,10 @@ def write_json(path: Path, obj) -> None:
             os.unlink(tmp)
 
 
-def config_key(model, dataset, protocol: dict, profile, seed, data_fingerprint, options, train_fraction) -> str:
-    text = json.dumps([model, dataset, protocol, profile, seed, data_fingerprint, options, train_fraction],
-                      sort_keys=True)
+def config_key(model, dataset, protocol: dict, profile, seed, data_fingerprint, options, train_fraction,
+               model_version: str = "") -> str:
+    key = [model, dataset, protocol, profile, seed, data_fingerprint, options, train_fraction]
+    text = json.dumps(key + [model_version] if model_version else key, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

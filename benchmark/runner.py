@@ -131,7 +131,7 @@ def run(cfg: RunConfig) -> list[dict]:
     results = []
     for name in cfg.models:
         key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, meta["fingerprint"],
-                         model_options[name], cfg.train_fraction)
+                         model_options[name], cfg.train_fraction, registry.model(name).version)
         draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(),
                  "profile": cfg.profile, "seed": cfg.seed,
                  "variant": variant_label(model_options[name], cfg.train_fraction)}

@@ -12,7 +12,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from benchmark import metrics
-from benchmark.contracts import Batch, Prediction
+from benchmark.contracts import POLAR_EXTRAS, Batch, Prediction
 from benchmark.protocol import SUBSETS, Protocol
 
 
@@ -63,9 +63,11 @@ def score_arrays(pred: Prediction, fut, fut_mask, lat, lon, subset, protocol: Pr
     chosen = mu[np.arange(n), mode]
     if protocol.mode == "predicted" and "point" in pred.extras:
         chosen = np.asarray(pred.extras["point"], np.float64)
-    weights = pred.extras.get("step_probs", pred.probs)          # per-step weights where given
-    nll = metrics.mixture_nll(mu, pred.sigma.astype(np.float64), pred.rho.astype(np.float64),
-                              np.asarray(weights, np.float64), fut)
+    weights = np.asarray(pred.extras.get("step_probs", pred.probs), np.float64)   # per-step weights where given
+    if pred.is_polar:
+        nll = polar_mixture_nll(*(np.asarray(pred.extras[k], np.float64) for k in POLAR_EXTRAS), weights, fut)
+    else:
+        nll = metrics.mixture_nll(mu, pred.sigma.astype(np.float64), pred.rho.astype(np.float64), weights, fut)
 
     def hits(probs, labels):
         return np.full(n, np.nan) if probs is None else (probs.argmax(1) == labels).astype(float)
@@ -74,6 +76,26 @@ def score_arrays(pred: Prediction, fut, fut_mask, lat, lon, subset, protocol: Pr
         sq=metrics.frame_errors(chosen, fut, protocol.error_frame), nll=nll, mask=mask,
         subset=np.asarray(subset), min_ade=ade.min(1), min_fde=metrics.final_displacement(mu, fut, mask).min(1),
         lat_hit=hits(pred.lat_probs, lat), lon_hit=hits(pred.lon_probs, lon), vehicle=vehicle_key(ids))
+
+
+# Below this distance from the ego at t the polar density's 1/rho factor is evaluated at RHO_FLOOR_M:
+# p(x, y) = p(rho, theta) / rho diverges at the origin, where a stopped vehicle's future can sit.
+RHO_FLOOR_M = 0.01
+
+
+def polar_mixture_nll(mu, sigma, rho, probs, fut):
+    """Per-step NLL (N, T), nats with densities in m^-2, of a mixture of Gaussians in polar coordinates.
+
+    mu (N, K, T, 2) = (rho m, theta rad), sigma (N, K, T, 2) (m, rad), rho (N, K, T) the correlation,
+    probs (N, K) or (N, T, K), fut (N, T, 2) Cartesian metres. Exact change of variables, no sampling:
+    (x, y) = (r cos theta, r sin theta) has Jacobian r, so p(x, y) = p(r, theta) / r, with r = |fut| and
+    theta = atan2(y, x) in (-pi, pi]; the 1/r factor is common to every mode. r is floored at
+    RHO_FLOOR_M. The polar density is a Gaussian on (r, theta); its mass outside r > 0,
+    theta in (-pi, pi] is the model's to keep negligible (angle origin away from the futures).
+    """
+    target = metrics.polar(np.asarray(fut, np.float64))
+    nll = metrics.mixture_nll(mu, sigma, rho, probs, target)
+    return nll + np.log(np.maximum(target[..., 0], RHO_FLOOR_M))
 
 
 def _clean(values):
