@@ -269,3 +269,123 @@ def _shortest_paths(lengths):
     for k in range(m):
         np.minimum(paths, paths[:, :, k:k + 1] + paths[:, k:k + 1, :], out=paths)
     return paths
+
+
+# ---------------------------------------------------------------------------------------------
+# The scene graph: every vehicle of the track table, per frame (computed once per dataset)
+
+SCENE_MEASURES_VERSION = "1"
+
+
+def scene_measures(recording: np.ndarray, frame: np.ndarray, pos: np.ndarray, radius_m: float = DEFAULT_RADIUS_M,
+                   progress: bool = False) -> np.ndarray:
+    """Per-frame graph measures of every row of a track table, over the whole scene of its frame.
+
+    recording, frame (R,) int, pos (R, 2) metres -> (R, 3) float32: the row's neighbour count at
+    that frame (eq. 8 edges: every other vehicle of the same recording and frame within
+    `radius_m`), its local closeness (eq. 12, k / sum of edge lengths) and its eigenvector
+    centrality (eq. 13) in the frame's graph G^t, with the same definitions (MIN_EDGE_M edges,
+    tie rule, r = 0 = no edges) as `behaviour_features`, whose nodes are one sample's ego and its
+    grid neighbours. The accumulated degree and the time derivatives depend on the history window,
+    so they are taken per sample from these columns (`bat.model.window_features`).
+
+    Vectorised: rows are sorted by (recording, frame, longitudinal position) and compared with the
+    rows k places further on, for k = 1, 2, ... while any pair is still within `radius_m`
+    longitudinally; the eigenvector is computed per connected component (scipy), batched by
+    component size, and the frame's principal eigenspace is assembled from its components.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    _check_radius(radius_m)
+    pos = np.asarray(pos, np.float64)
+    R = len(frame)
+    if pos.shape != (R, 2) or not np.isfinite(pos).all():
+        raise BenchError(f"scene graph positions must be finite, of shape ({R}, 2); got {pos.shape}")
+    out = np.zeros((R, len(MEASURES)))
+    if R == 0 or radius_m == 0:
+        return out.astype(np.float32)
+    _, frame_key = np.unique(np.stack([np.asarray(recording, np.int64), np.asarray(frame, np.int64)], 1),
+                             axis=0, return_inverse=True)
+    frame_key = frame_key.reshape(-1)
+    order = np.lexsort((pos[:, 1], frame_key))
+    key_s, pos_s = frame_key[order], pos[order]
+    first, second, length = [], [], []
+    active = np.arange(R - 1)
+    k = 1
+    while len(active):
+        other = active + k
+        inside = other < R
+        active, other = active[inside], other[inside]
+        near = (key_s[other] == key_s[active]) & (pos_s[other, 1] - pos_s[active, 1] <= radius_m)
+        active, other = active[near], other[near]      # beyond k, a row not near at k is never near again
+        d = np.hypot(*(pos_s[other] - pos_s[active]).T)
+        edge = d <= radius_m
+        first.append(order[active[edge]])
+        second.append(order[other[edge]])
+        length.append(np.maximum(d[edge], MIN_EDGE_M))
+        k += 1
+    i, j, d = (np.concatenate(x) for x in (first, second, length))
+    count = np.bincount(i, minlength=R) + np.bincount(j, minlength=R)
+    total = np.bincount(i, d, R) + np.bincount(j, d, R)
+    out[:, 0] = count
+    out[:, 1] = np.divide(count, total, out=np.zeros(R), where=count > 0)
+    if len(i):
+        adjacency = coo_matrix((d, (i, j)), shape=(R, R)).tocsr()
+        _, component = connected_components(adjacency, directed=False)
+        out[:, 2] = _scene_eigenvector(i, j, d, component, frame_key, count > 0, progress)
+    return out.astype(np.float32)
+
+
+def _scene_eigenvector(i, j, d, component, frame_key, linked, progress, max_bytes=64 << 20):
+    """Eigenvector centrality (R,) of every row in its frame's graph, from per-component Perron pairs."""
+    from tqdm.auto import tqdm
+
+    R = len(component)
+    rows = np.flatnonzero(linked)                     # rows with an edge: components of size >= 2
+    comp_ids, comp_of_row = np.unique(component[rows], return_inverse=True)
+    size = np.bincount(comp_of_row)
+    by_comp = rows[np.argsort(comp_of_row, kind="stable")]          # rows grouped by component
+    slot = np.full(R, -1)
+    starts = np.r_[0, np.cumsum(size)[:-1]]
+    slot[by_comp] = np.arange(len(by_comp)) - np.repeat(starts, size)   # place within the component
+    comp_index = np.full(R, -1)
+    comp_index[rows] = comp_of_row
+    edge_comp = comp_index[i]
+    radius = np.zeros(len(size))                       # spectral radius per component
+    vector = np.zeros(R)                               # unit Perron vector entries, per row
+    sizes = np.unique(size)
+    bar = tqdm(total=len(size), desc="bat scene graph: eigenvectors", unit="component", disable=not progress,
+               leave=False)
+    for m in sizes:
+        comps = np.flatnonzero(size == m)
+        chunk = max(1, max_bytes // (8 * m * m))
+        for lo in range(0, len(comps), chunk):
+            part = comps[lo:lo + chunk]
+            local = np.full(len(size), -1)
+            local[part] = np.arange(len(part))
+            e = local[edge_comp] >= 0
+            A = np.zeros((len(part), m, m))
+            c = local[edge_comp[e]]
+            A[c, slot[i[e]], slot[j[e]]] = d[e]
+            A[c, slot[j[e]], slot[i[e]]] = d[e]
+            values, vectors = np.linalg.eigh(A)
+            perron = np.abs(vectors[:, :, -1])          # Perron-Frobenius: one sign, simple root
+            radius[part] = values[:, -1]
+            members = by_comp[np.repeat(starts[part], m) + np.tile(np.arange(m), len(part))]
+            vector[members] = perron.reshape(-1)
+            bar.update(len(part))
+    bar.close()
+    # The frame's principal eigenspace is spanned by its components whose spectral radius ties the
+    # largest; the value is the normalised projection of the all-ones vector onto it (module docstring).
+    comp_frame = frame_key[by_comp[starts]]
+    top = np.zeros(frame_key.max() + 1)
+    np.maximum.at(top, comp_frame, radius)
+    tied = radius >= top[comp_frame] * (1 - EIGEN_TIE_RTOL)
+    ones_dot = np.bincount(comp_of_row, vector[rows], len(size)) * tied   # <v_c, 1> on tied components
+    norm2 = np.zeros_like(top)
+    np.add.at(norm2, comp_frame, ones_dot ** 2)
+    out = np.zeros(R)
+    scale = ones_dot / np.sqrt(np.where(norm2[comp_frame] > 0, norm2[comp_frame], 1.0))
+    out[rows] = vector[rows] * scale[comp_of_row]
+    return out

@@ -6,21 +6,46 @@ the ego at the prediction time t (x lateral, grows to the right; y longitudinal,
 Module map (paper -> attribute of `BATNetwork`; `None` when an ablation removes it):
 - behaviour-aware   `behaviour`   graph features of the ego per frame -> embedding -> LSTM 32
 - interaction-aware `interaction` one LSTM 64 shared by the ego's and every neighbour's history,
-                                  fed through a position-encoding layer
+                                  fed through a position-encoding layer and (item 3) the vehicle's
+                                  own behaviour features
 - priority-aware    `priority`    attention weights of the ego over its neighbours, then an MLP
                                   and max-pooling over the neighbours
 - position-aware    `position`    the ego's own history -> position encoding -> LSTM 64
 - decoder           `decoder`     fusion -> maneuver softmax heads -> per-mode MLP -> LSTM 128 ->
-                                  bivariate Gaussian per future step
+                                  bivariate Gaussian per future step, in polar coordinates
+
+What is the paper's and what is a reading. The paper's, each pinned by a test in
+tests/test_bat_model.py and switchable to the first implementation (the `BATConfig` field and
+model option in brackets, first value the paper's):
+- P1 outputs in polar coordinates [output_frame = polar | cartesian]: the decoder gives a
+  Gaussian over (rho, theta) per step (the equations after eq. 4 write inputs and outputs so). Its
+  mean converts directly to the Cartesian point forecast; the NLL is exact, p(x, y) =
+  p(rho, theta) / rho (`benchmark.scoring.polar_mixture_nll`, the Prediction carries the polar
+  Gaussian). "cartesian" = the first implementation's (x, y) Gaussians.
+- P2 the behaviour graph G^t holds every vehicle V^t of the scene at each history frame within
+  the distance threshold [graph_rule, option graph = scene | grid]: the per-frame measures of every track-table
+  row are built once per dataset and cached with the index (`bat.graph.scene_measures`,
+  `benchmark.contracts.RowFeatureSpec`). "grid" = the first implementation's graph of the ego and
+  its <= 39 same-split grid neighbours with full history, computed in every batch.
+- P3 the surrounding agents' behaviour [neighbour_behaviour = true | false]: every vehicle's 9
+  features enter its own interaction encoding (see reading 7). "false" = only the ego's are used.
+- P4 (loss, in bat.predictor) and P5 (maneuver classes, the protocol) are stated there.
 
 Readings chosen where the paper is ambiguous (each one is tested in tests/test_bat_model.py):
 1. Polar frame: rho = |p|, theta = atan2(y, x) of the position p = (x, y) relative to the ego at t,
    i.e. the mathematical angle in the road frame: 0 = straight to the right, pi/2 = straight
-   ahead, -pi/2 = straight behind. The ego's own history (behind it) then stays far from the
-   +-pi wrap-around, which falls on the ego's left at dy = 0. theta(0, 0) = 0 (atan2 convention).
+   ahead, -pi/2 = straight behind. The ego's own history (behind it) and its futures (ahead) then
+   stay far from the +-pi cut, which falls on the ego's left at dy = 0. theta(0, 0) = 0 (atan2).
+   Output means: rho = unit * softplus(.) > 0, theta = pi/2 + 0.1 * (.) (a fresh network predicts
+   "ahead"; like the 10 m length unit, the 0.1 rad angle unit keeps the output layer's weights of
+   O(1): at 100 m, 0.01 rad is 1 m laterally, and with 1 rad units the 64-sample overfit test ends
+   twice as far from its targets), sigma_rho = unit * exp(.), sigma_theta = exp(.) radians,
+   correlation tanh(.).
+   The Prediction's Cartesian sigma / rho are the linearised spread J S J^T at the mean (plots
+   only; the NLL is scored from the polar Gaussian).
 2. Behaviour vector: the behaviour LSTM reads the EGO's 9 graph features per frame (the
    centralities of node 0 already depend on every neighbour through the graph); the final
-   hidden state is the behaviour vector.
+   hidden state is the behaviour vector (`BATNetwork.behaviour_vector`).
 3. Priority: the ego's interaction encoding is the query, each present neighbour's encoding the
    key; the softmax over present neighbours gives the attention weights alpha (B, G), returned
    in `NetOutput.extras["attention"]`. Each neighbour's value is scaled by its weight, passed
@@ -32,29 +57,49 @@ Readings chosen where the paper is ambiguous (each one is tested in tests/test_b
    mode, then an MLP, repeated over the T future steps into the LSTM 128. The mixture weight of
    mode (l, m) is P(lat = l) * P(lon = m), from the predicted probabilities only.
 5. Ablations: A (`coordinates="cartesian"`) feeds (x, y) instead of (rho, theta) to every
-   position-encoding layer; B removes `behaviour`; C removes `interaction` and with it
-   `priority`, which has nothing to attend over without neighbour encodings; D removes
-   `priority` and max-pools the raw neighbour encodings instead (no attention, no MLP).
+   position-encoding layer and decodes Cartesian Gaussians (the paper's model A is "Cartesian
+   coordinates"); B removes `behaviour` (and the behaviour inputs of the interaction encodings);
+   C removes `interaction` and with it `priority`, which has nothing to attend over without
+   neighbour encodings; D removes `priority` and max-pools the raw neighbour encodings instead.
 6. Units: the layers work in lengths of `length_unit_m` (10 m): encoder inputs (rho or x, y)
-   are divided by it, and the decoder's means and standard deviations multiplied by it. The
-   paper does not say; with raw metres (futures reach 150 m) an LSTM-bounded output layer
-   needs weights of O(100) and Adam at lr 1e-3 takes tens of thousands of steps to get there.
-   Angles stay in radians and the graph works in metres.
+   are divided by it, and the decoder's lengths multiplied by it. The paper does not say; with
+   raw metres (futures reach 150 m) an LSTM-bounded output layer needs weights of O(100) and
+   Adam at lr 1e-3 takes tens of thousands of steps to get there. Angles stay in radians.
+7. Scene graph: the accumulated degree (eq. 11) and the derivatives (BLE, BIE) are taken over each
+   sample's own history window from the cached per-frame measures (`window_features`), exactly as
+   the grid rule takes them; a neighbour's features are those of its own track-table rows, so
+   neighbours have the same 9 features as the ego. Each vehicle's interaction LSTM reads, per
+   frame, its position encoding concatenated with an embedding of log1p(its 9 features).
+   A batch that carries no cached features (one not gathered by the runner, e.g. a synthetic
+   test batch) falls back to the grid graph of its own vehicles, with a warning.
 """
 
 from __future__ import annotations
 
+import math
+import warnings
 from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.nn import functional as F
 
 from bat import graph
 from benchmark.training import NetOutput, TensorBatch
 
+# Bump whenever the network, its inputs or its training change what a trained BAT predicts, so that
+# stored results and checkpoints of an older BAT are not reused (part of every BAT run's key).
+# 1: first implementation; 2: the paper's polar outputs, scene graph, neighbours' behaviour, NLL + RMSE.
+NETWORK_VERSION = "2"
 NUM_BEHAVIOUR_FEATURES = 9      # degree, closeness, eigenvector, BLE x3, BIE x3 (bat.graph)
-RHO_LIMIT = 0.99                # keeps 1 - rho^2 away from 0 in float32
+NUM_MEASURES = len(graph.MEASURES)
+CORRELATION_LIMIT = 0.99        # BAT's |correlation| bound: keeps 1 - r^2 away from 0 in float32
+GRAPH_RULES = ("scene", "grid")
+OUTPUT_FRAMES = ("polar", "cartesian")
+ROW_FEATURES = "bat.graph"      # name of the cached per-row scene measures in Batch.row_features
+AHEAD = math.pi / 2             # theta of "straight ahead" (reading 1): the polar means' origin
+ANGLE_SCALE = 0.1               # the decoder's angle output is in units of 0.1 rad (reading 1)
 
 
 @dataclass(frozen=True)
@@ -67,7 +112,10 @@ class BATConfig:
     num_lat: int
     num_lon: int
     fut_len: int
-    coordinates: str = "polar"          # polar | cartesian (ablation A)
+    coordinates: str = "polar"          # polar | cartesian (ablation A): the encoders' inputs
+    output_frame: str = "polar"         # polar (P1) | cartesian (first implementation)
+    graph_rule: str = "scene"           # scene (P2) | grid (first implementation)
+    neighbour_behaviour: bool = True    # P3; False = only the ego's behaviour features are used
     use_behaviour: bool = True          # ablation B turns it off
     use_interaction: bool = True        # ablation C turns it off
     use_priority: bool = True           # ablation D turns it off
@@ -84,8 +132,10 @@ class BATConfig:
     decoder_hidden: int = 128           # paper: LSTM 128
 
     def __post_init__(self):
-        if self.coordinates not in ("polar", "cartesian"):
-            raise ValueError(f"coordinates must be 'polar' or 'cartesian', got {self.coordinates!r}")
+        for name, valid in (("coordinates", ("polar", "cartesian")), ("output_frame", OUTPUT_FRAMES),
+                            ("graph_rule", GRAPH_RULES)):
+            if getattr(self, name) not in valid:
+                raise ValueError(f"{name} must be one of {', '.join(valid)}, got {getattr(self, name)!r}")
         if self.use_priority and not self.use_interaction:
             raise ValueError("the priority module attends over interaction encodings: it needs them")
 
@@ -99,11 +149,38 @@ class BATConfig:
     def num_modes(self) -> int:
         return self.num_lat * self.num_lon
 
+    @property
+    def interaction_reads_behaviour(self) -> bool:
+        return self.use_behaviour and self.use_interaction and self.neighbour_behaviour
+
 
 def to_polar(xy: Tensor) -> Tensor:
     """(..., 2) Cartesian (x lateral, y longitudinal) metres -> (..., 2) (rho metres, theta rad)."""
     x, y = xy[..., 0], xy[..., 1]
     return torch.stack([torch.hypot(x, y), torch.atan2(y, x)], -1)
+
+
+def window_features(measures: Tensor, present: Tensor, dt: float) -> Tensor:
+    """The 9 behaviour features over a history window from per-frame measures.
+
+    measures (B, N, H, 3) = (neighbour count, closeness, eigenvector) per vehicle and history point,
+    present (B, N) bool -> (B, N, H, 9) float32: the count accumulated over the window (eq. 11),
+    closeness, eigenvector, then |d/dt| and |d^2/dt^2| of the three with the stencils of
+    `bat.graph.time_derivatives` (H >= 4); 0 for absent vehicles. The torch twin of the window part
+    of `bat.graph.behaviour_features`.
+    """
+    m = measures.to(torch.float64)
+    m = torch.cat([m[..., :1].cumsum(2), m[..., 1:]], -1)
+    first = torch.empty_like(m)
+    first[:, :, 1:-1] = (m[:, :, 2:] - m[:, :, :-2]) / (2 * dt)
+    first[:, :, 0] = (-3 * m[:, :, 0] + 4 * m[:, :, 1] - m[:, :, 2]) / (2 * dt)
+    first[:, :, -1] = (3 * m[:, :, -1] - 4 * m[:, :, -2] + m[:, :, -3]) / (2 * dt)
+    second = torch.empty_like(m)
+    second[:, :, 1:-1] = m[:, :, :-2] - 2 * m[:, :, 1:-1] + m[:, :, 2:]
+    second[:, :, 0] = 2 * m[:, :, 0] - 5 * m[:, :, 1] + 4 * m[:, :, 2] - m[:, :, 3]
+    second[:, :, -1] = 2 * m[:, :, -1] - 5 * m[:, :, -2] + 4 * m[:, :, -3] - m[:, :, -4]
+    features = torch.cat([m, first.abs(), second.abs() / dt ** 2], -1)
+    return (features * present[:, :, None, None]).to(torch.float32)
 
 
 class PositionEncoding(nn.Module):
@@ -133,59 +210,86 @@ def last_hidden(lstm: nn.LSTM, seq: Tensor) -> Tensor:
 
 
 class GraphFeatures(nn.Module):
-    """The dynamic geometric graph's behaviour features of the ego, per history frame.
+    """The dynamic geometric graph's behaviour features of the ego and its neighbour slots.
 
-    Not trainable: `bat.graph.behaviour_features` on numpy, nodes = the ego (node 0) and its G
-    grid neighbours (`bat.graph.batch_nodes`). Of the (B, H, 1+G, 9) features only the ego's row
-    is kept (reading 2 of the module docstring).
-    hist (B, H, 2), nbrs (B, G, H, 2), nbr_mask (B, G) -> (B, H, 9) float32 on hist's device.
+    Not trainable. inputs (TensorBatch) -> (B, 1+G, H, 9) float32 on the batch's device, vehicle 0 =
+    the ego. Graph rule "scene" (P2): `window_features` of the cached per-row scene measures
+    `inputs.row_features["bat.graph"]` (B, 1+G, H, 3). Graph rule "grid" (first implementation):
+    `bat.graph.behaviour_features` on numpy over the batch's own nodes, the ego and its G grid
+    neighbours (`bat.graph.batch_nodes`), in every batch.
     """
 
-    def __init__(self, radius_m: float, dt: float):
+    def __init__(self, rule: str, radius_m: float, dt: float):
         super().__init__()
-        self.radius_m, self.dt = float(radius_m), float(dt)
+        self.rule, self.radius_m, self.dt = rule, float(radius_m), float(dt)
+        self.warned = False
 
-    def forward(self, hist: Tensor, nbrs: Tensor, nbr_mask: Tensor) -> Tensor:
-        pos, present = graph.batch_nodes(*(t.detach().cpu().numpy() for t in (hist, nbrs, nbr_mask)))
-        features = graph.behaviour_features(pos, present, self.radius_m, self.dt)
-        return torch.from_numpy(np.ascontiguousarray(features[:, :, 0])).to(hist.device)
+    def forward(self, inputs: TensorBatch) -> Tensor:
+        measures = inputs.row_features.get(ROW_FEATURES) if self.rule == "scene" else None
+        if measures is not None:
+            present = torch.cat([torch.ones_like(inputs.nbr_mask[:, :1]), inputs.nbr_mask], 1)
+            return window_features(measures, present, self.dt)
+        if self.rule == "scene" and not self.warned:
+            warnings.warn(f"BAT graph=scene: this batch carries no '{ROW_FEATURES}' row features (it was not "
+                          "gathered by the runner); its graph is the ego and its grid neighbours", stacklevel=2)
+            self.warned = True
+        arrays = (t.detach().cpu().numpy() for t in (inputs.hist, inputs.nbrs, inputs.nbr_mask))
+        pos, present = graph.batch_nodes(*arrays)
+        features = graph.behaviour_features(pos, present, self.radius_m, self.dt)   # (B, H, 1+G, 9)
+        return torch.from_numpy(np.ascontiguousarray(features.transpose(0, 2, 1, 3))).to(inputs.hist.device)
 
     def extra_repr(self) -> str:
-        return f"radius_m={self.radius_m:.4f}, dt={self.dt}"
+        return f"rule={self.rule}, radius_m={self.radius_m:.4f}, dt={self.dt}"
 
 
-class BehaviourModule(nn.Module):
-    """Ego graph features per frame (B, H, 9) -> embedding -> LSTM -> behaviour vector (B, hidden).
-
-    The features are non-negative and span several decades (the accumulated degree reaches
-    hundreds, second derivatives at dt = 0.2 s thousands), so the embedding reads log1p of them.
-    """
+class BehaviourEmbedding(nn.Module):
+    """9 graph features per frame -> an embedding. The features are non-negative and span several
+    decades (the accumulated degree reaches hundreds, second derivatives at dt = 0.2 s thousands),
+    so the layer reads log1p of them."""
 
     def __init__(self, cfg: BATConfig):
         super().__init__()
         self.embed = nn.Linear(NUM_BEHAVIOUR_FEATURES, cfg.behaviour_embedding)
         self.act = nn.LeakyReLU(0.1)
+
+    def forward(self, features: Tensor) -> Tensor:
+        return self.act(self.embed(torch.log1p(features)))
+
+
+class BehaviourModule(nn.Module):
+    """Ego graph features per frame (B, H, 9) -> embedding -> LSTM -> behaviour vector (B, hidden)."""
+
+    def __init__(self, cfg: BATConfig):
+        super().__init__()
+        self.embed = BehaviourEmbedding(cfg)
         self.lstm = nn.LSTM(cfg.behaviour_embedding, cfg.behaviour_hidden, batch_first=True)
 
     def forward(self, features: Tensor) -> Tensor:
-        return last_hidden(self.lstm, self.act(self.embed(torch.log1p(features))))
+        return last_hidden(self.lstm, self.embed(features))
 
 
 class InteractionModule(nn.Module):
     """One LSTM shared by every vehicle.
 
-    histories (B, N, H, 2), present (B, N) bool -> encodings (B, N, hidden), 0 where absent.
-    Only present vehicles go through the LSTM (most grid cells are empty).
+    histories (B, N, H, 2), present (B, N) bool, behaviour (B, N, H, 9) or None -> encodings
+    (B, N, hidden), 0 where absent. With behaviour features (P3) each frame's LSTM input is the
+    position encoding concatenated with the vehicle's behaviour embedding. Only present vehicles
+    go through the LSTM (most grid cells are empty).
     """
 
     def __init__(self, cfg: BATConfig):
         super().__init__()
         self.encode_position = PositionEncoding(cfg.coordinates, cfg.position_embedding, cfg.length_unit_m)
-        self.lstm = nn.LSTM(cfg.position_embedding, cfg.interaction_hidden, batch_first=True)
+        self.encode_behaviour = BehaviourEmbedding(cfg) if cfg.interaction_reads_behaviour else None
+        width = cfg.position_embedding + (cfg.behaviour_embedding if self.encode_behaviour is not None else 0)
+        self.lstm = nn.LSTM(width, cfg.interaction_hidden, batch_first=True)
 
-    def forward(self, histories: Tensor, present: Tensor) -> Tensor:
+    def forward(self, histories: Tensor, present: Tensor, behaviour: Tensor | None = None) -> Tensor:
         B, N = present.shape
-        encoded = last_hidden(self.lstm, self.encode_position(histories[present]))      # (P, hidden)
+        steps = self.encode_position(histories[present])                                 # (P, H, E)
+        if self.encode_behaviour is not None:
+            steps = torch.cat([steps, self.encode_behaviour(behaviour[present])], -1)
+        encoded = last_hidden(self.lstm, steps)                                          # (P, hidden)
         out = encoded.new_zeros(B, N, encoded.shape[-1])
         out[present] = encoded
         return out
@@ -237,8 +341,8 @@ class PositionModule(nn.Module):
 class ManeuverDecoder(nn.Module):
     """Fused context (B, F) -> maneuver logits and one bivariate Gaussian track per mode.
 
-    Returns lat_logits (B, L), lon_logits (B, M) and raw (B, K, T, 5) = (mu_x, mu_y, log sigma_x,
-    log sigma_y, pre-tanh rho), mode k = lat * M + lon.
+    Returns lat_logits (B, L), lon_logits (B, M) and raw (B, K, T, 5), mode k = lat * M + lon; the
+    five raw outputs per step are read by `cartesian_gaussian` or `polar_gaussian`.
     """
 
     def __init__(self, cfg: BATConfig):
@@ -268,20 +372,54 @@ class ManeuverDecoder(nn.Module):
         return self.lat_head(fused), self.lon_head(fused), raw
 
 
+def cartesian_gaussian(raw: Tensor, unit: float) -> tuple[Tensor, Tensor, Tensor]:
+    """raw (..., 5) -> mu (..., 2) m, sigma (..., 2) m, rho (...): the first implementation's head."""
+    return (unit * raw[..., :2], unit * torch.exp(raw[..., 2:4].clamp(-9.0, 5.0)),
+            CORRELATION_LIMIT * torch.tanh(raw[..., 4]))
+
+
+def polar_gaussian(raw: Tensor, unit: float) -> tuple[Tensor, Tensor, Tensor]:
+    """raw (..., 5) -> a Gaussian over (rho, theta) (reading 1): mean (..., 2) (m, rad), sigma (..., 2)
+    (m, rad), correlation (...)."""
+    mean = torch.stack([unit * F.softplus(raw[..., 0]), AHEAD + ANGLE_SCALE * raw[..., 1]], -1)
+    sigma = torch.stack([unit * torch.exp(raw[..., 2].clamp(-9.0, 5.0)), torch.exp(raw[..., 3].clamp(-12.0, 1.0))], -1)
+    return mean, sigma, CORRELATION_LIMIT * torch.tanh(raw[..., 4])
+
+
+def polar_to_cartesian(mean: Tensor, sigma: Tensor, corr: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """A polar Gaussian's Cartesian point (rho cos theta, rho sin theta) and its linearised spread.
+
+    Covariance J S J^T with J = d(x, y)/d(rho, theta) at the mean; returns mu (..., 2), sigma (..., 2)
+    and the correlation (...), bounded by CORRELATION_LIMIT. Only the point is exact.
+    """
+    r, th = mean[..., 0], mean[..., 1]
+    c, s = torch.cos(th), torch.sin(th)
+    sr, st = sigma[..., 0], sigma[..., 1] * r.clamp(min=1e-3)           # angular spread in metres
+    # J S J^T with J = [[c, -r s], [s, r c]] and S = [[sr^2, k sr st/r], [., st^2/r^2]] written out
+    vxx = (c * sr) ** 2 + (s * st) ** 2 - 2 * corr * c * s * sr * st
+    vyy = (s * sr) ** 2 + (c * st) ** 2 + 2 * corr * c * s * sr * st
+    vxy = c * s * (sr ** 2 - st ** 2) + corr * sr * st * (c ** 2 - s ** 2)
+    sx, sy = vxx.clamp(min=1e-12).sqrt(), vyy.clamp(min=1e-12).sqrt()
+    rho = (vxy / (sx * sy)).clamp(-CORRELATION_LIMIT, CORRELATION_LIMIT)
+    return torch.stack([r * c, r * s], -1), torch.stack([sx, sy], -1), rho
+
+
 class BATNetwork(nn.Module):
     """The whole BAT network; which modules exist follows `BATConfig` (see the module docstring).
 
     forward(inputs) takes a `benchmark.training.TensorBatch`:
       hist (B, H, 2) ego history, metres relative to the ego at t
       nbrs (B, G, H, 2) neighbour histories, same frame; nbr_mask (B, G) bool
-    and returns a `benchmark.training.NetOutput`. The graph features are computed inside
-    (`graph_features`, not trainable), so every trainer path (fit, validation, predict) gets them.
+      row_features["bat.graph"] (B, 1+G, H, 3) the cached scene measures (graph rule "scene")
+    and returns a `benchmark.training.NetOutput`; with polar outputs its extras hold the polar
+    Gaussian (polar_mu, polar_sigma, polar_rho, see `benchmark.contracts.Prediction`). The graph
+    features are taken inside (`graph_features`, not trainable), so every trainer path gets them.
     """
 
     def __init__(self, cfg: BATConfig):
         super().__init__()
         self.cfg = cfg
-        self.graph_features = GraphFeatures(cfg.radius_m, cfg.dt) if cfg.use_behaviour else None
+        self.graph_features = GraphFeatures(cfg.graph_rule, cfg.radius_m, cfg.dt) if cfg.use_behaviour else None
         self.behaviour = BehaviourModule(cfg) if cfg.use_behaviour else None
         self.interaction = InteractionModule(cfg) if cfg.use_interaction else None
         self.priority = PriorityModule(cfg) if cfg.use_priority else None
@@ -300,17 +438,25 @@ class BATNetwork(nn.Module):
             size += cfg.priority_hidden if cfg.use_priority else cfg.interaction_hidden
         return size
 
+    def behaviour_vector(self, inputs: TensorBatch, features: Tensor | None = None) -> Tensor:
+        """(B, behaviour_hidden): the behaviour LSTM's final hidden state (reading 2)."""
+        if self.behaviour is None:
+            raise ValueError("this BAT has no behaviour-aware module (ablation B)")
+        features = self.graph_features(inputs) if features is None else features
+        return self.behaviour(features[:, 0])
+
     def encode(self, inputs: TensorBatch) -> tuple[Tensor, Tensor | None]:
         """Fused context (B, fusion_size) and the attention weights (B, G) or None."""
-        parts, attention = [self.position(inputs.hist)], None
+        parts, attention, features = [self.position(inputs.hist)], None, None
         if self.behaviour is not None:
-            features = self.graph_features(inputs.hist, inputs.nbrs, inputs.nbr_mask)
-            parts.append(self.behaviour(features))
+            features = self.graph_features(inputs)                                  # (B, 1+G, H, 9)
+            parts.append(self.behaviour_vector(inputs, features))
         if self.interaction is not None:
             present = inputs.nbr_mask
             vehicles = torch.cat([inputs.hist.unsqueeze(1), inputs.nbrs], 1)      # (B, 1+G, H, 2)
             with_ego = torch.cat([torch.ones_like(present[:, :1]), present], 1)
-            encodings = self.interaction(vehicles, with_ego)
+            behaviour = features if self.cfg.interaction_reads_behaviour else None
+            encodings = self.interaction(vehicles, with_ego, behaviour)
             ego, neighbours = encodings[:, 0], encodings[:, 1:]
             if self.priority is not None:
                 pooled, attention = self.priority(ego, neighbours, present)
@@ -326,15 +472,20 @@ class BATNetwork(nn.Module):
         log_probs = (torch.log_softmax(lat_logits, -1).unsqueeze(-1)
                      + torch.log_softmax(lon_logits, -1).unsqueeze(-2)).flatten(1)      # (B, L*M)
         unit = self.cfg.length_unit_m
+        extras = {} if attention is None else {"attention": attention}
+        if self.cfg.output_frame == "polar":
+            polar = polar_gaussian(raw, unit)
+            mu, sigma, rho = polar_to_cartesian(*polar)
+            extras.update(zip(("polar_mu", "polar_sigma", "polar_rho"), polar, strict=True))
+        else:
+            mu, sigma, rho = cartesian_gaussian(raw, unit)
         return {
-            "mu": unit * raw[..., :2],
-            "sigma": unit * torch.exp(raw[..., 2:4].clamp(-9.0, 5.0)),
-            "rho": RHO_LIMIT * torch.tanh(raw[..., 4]),
+            "mu": mu, "sigma": sigma, "rho": rho,
             "log_probs": log_probs,
             "lat_logits": lat_logits,
             "lon_logits": lon_logits,
             "mode_maneuvers": self.mode_maneuvers,
-            "extras": {} if attention is None else {"attention": attention},
+            "extras": extras,
         }
 
     def forward(self, inputs: TensorBatch) -> NetOutput:

@@ -16,7 +16,7 @@ from scipy.stats import multivariate_normal
 
 from bat import graph
 from bat.model import BATNetwork, to_polar
-from bat.predictor import BAT, VARIANTS, BATCartesian, BATNoBehavior, BATNoInteraction, BATNoPriority
+from bat.predictor import BAT, VARIANTS, BATCartesian, BATNoBehaviour, BATNoInteraction, BATNoPriority
 from benchmark.contracts import ArraySampleSet, FitContext
 from benchmark.errors import BenchError
 from benchmark.protocol import Protocol
@@ -28,6 +28,8 @@ TINY = {"position_embedding": 8, "behaviour_embedding": 4, "behaviour_hidden": 6
         "position_hidden": 12, "priority_hidden": 14, "fusion_size": 16, "decoder_hidden": 16}
 EGO_CELL = 19   # the grid cell around the ego itself (same lane, |dy| < 7.5 ft)
 DEO2018 = Protocol()
+# synthetic batches carry no cached scene measures: BAT falls back to their grid graph, with a warning
+pytestmark = pytest.mark.filterwarnings("ignore:BAT graph=scene")
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -114,7 +116,7 @@ def test_full_model_has_every_module_with_the_paper_sizes():
 
 
 @pytest.mark.parametrize("cls, removed, kept", [
-    (BATNoBehavior, {"graph_features", "behaviour"}, {"interaction", "priority", "position"}),
+    (BATNoBehaviour, {"graph_features", "behaviour"}, {"interaction", "priority", "position"}),
     (BATNoInteraction, {"interaction", "priority"}, {"graph_features", "behaviour", "position"}),
     (BATNoPriority, {"priority"}, {"graph_features", "behaviour", "interaction", "position"}),
     (BATCartesian, set(), {"graph_features", "behaviour", "interaction", "priority", "position"}),
@@ -153,7 +155,7 @@ def test_no_behaviour_ablation_never_builds_the_graph(monkeypatch):
         raise AssertionError("the graph was built")
 
     monkeypatch.setattr(graph, "behaviour_features", forbidden)
-    make_model(BATNoBehavior).network(TensorBatch.from_batch(make_batch(4), "cpu"))
+    make_model(BATNoBehaviour).network(TensorBatch.from_batch(make_batch(4), "cpu"))
     with pytest.raises(AssertionError, match="graph was built"):
         make_model(BAT).network(TensorBatch.from_batch(make_batch(4), "cpu"))
 
@@ -222,9 +224,12 @@ def test_modes_follow_the_protocol_and_weights_are_predicted_maneuver_products(n
                                    rtol=1e-5)
 
 
-def test_loss_is_nll_plus_mse_plus_cross_entropy_of_the_true_maneuver_mode():
-    """Hand-made 2-sample output scored against scipy's bivariate normal and hand arithmetic."""
-    model = make_model(BAT)
+@pytest.mark.parametrize("loss", ["nll+rmse", "nll+mse"])
+def test_loss_is_nll_plus_rmse_plus_cross_entropy_of_the_true_maneuver_mode(loss):
+    """Hand-made 2-sample output scored against scipy's bivariate normal and hand arithmetic.
+
+    The paper's loss (P4) adds the RMSE in metres; the first implementation (loss=nll+mse) the MSE."""
+    model = make_model(BAT, loss=loss)
     rng = np.random.default_rng(4)
     B, K, T = 2, 6, 3
     mu, target = rng.normal(size=(B, K, T, 2)), rng.normal(size=(B, T, 2))
@@ -248,7 +253,8 @@ def test_loss_is_nll_plus_mse_plus_cross_entropy_of_the_true_maneuver_mode():
     def ce(logits, labels):
         return np.mean([np.log(np.exp(row).sum()) - row[c] for row, c in zip(logits, labels, strict=True)])
 
-    expected = np.mean(nll) + np.mean(sq) + ce(lat_logits, lat) + ce(lon_logits, lon)
+    error = np.sqrt(np.mean(sq)) if loss == "nll+rmse" else np.mean(sq)
+    expected = np.mean(nll) + error + ce(lat_logits, lat) + ce(lon_logits, lon)
     assert float(model.loss(out, inputs, "nll")) == pytest.approx(expected, rel=1e-9)
 
 
@@ -272,8 +278,8 @@ def test_radius_option_reaches_the_graph(monkeypatch, text, metres):
 def test_zero_radius_gives_the_behaviour_module_only_zero_features():
     net = make_model(BAT, radius_ft=0).network
     batch = TensorBatch.from_batch(make_batch(4), "cpu")
-    features = net.graph_features(batch.hist, batch.nbrs, batch.nbr_mask)
-    assert features.shape == (4, 16, 9) and torch.count_nonzero(features) == 0
+    features = net.graph_features(batch)
+    assert features.shape == (4, 40, 16, 9) and torch.count_nonzero(features) == 0
 
 
 def test_bad_options_are_rejected():
@@ -319,7 +325,9 @@ def test_overfits_64_samples():
     model = BAT(FitContext(Protocol(), progress=False, options={**sizes, **fit_options(120, "3e-3")}))
     model.fit(train, val)
     before, after = true_mode_rmse(untrained, batch), true_mode_rmse(model, batch)
-    assert after < 0.1 * before and after < 6.0, (before, after)
+    # the RMSE term's gradient is 1 / (2 RMSE) times the MSE's, so the paper's loss (P4) descends
+    # more slowly than the first implementation's, which reached < 0.1 x and < 6 m in these steps
+    assert after < 0.15 * before and after < 8.0, (before, after)
 
 
 def test_training_is_deterministic_and_save_load_round_trips(tmp_path):
