@@ -98,7 +98,20 @@ def caption(results: list[dict], what: str, units: str) -> str:
     return (f"{what} on {r['dataset']} — protocol {p['name']} (error frame {p['error_frame']}, "
             f"horizon {p['horizon']}, mode {p['mode']}, t_h {p['hist_frames'] / p['rate_hz']:g} s, "
             f"t_f {p['fut_frames'] / p['rate_hz']:g} s), profile {r['profile']}, seed {r['seed']}; "
-            f"{units}; test samples per horizon N = {', '.join(map(str, n))}; models: {models}.")
+            f"{units}; test samples per horizon N = {', '.join(map(str, n))}; models: {models}; "
+            f"{maneuver_classes(results)}.")
+
+
+def maneuver_classes(results: list[dict]) -> str:
+    """Which maneuver classes (lateral x longitudinal, from each row's protocol) each row used; a row
+    uses them when it predicts maneuvers (its results carry a lateral accuracy)."""
+    used = defaultdict(set)
+    for r in results:
+        p = r["protocol"]
+        classes = f"{p['num_lat']} x {p['num_lon']}" if "lat_accuracy" in r["splits"]["overall"] else "none"
+        used[classes].add(label(r))
+    parts = [f"{classes} for {', '.join(sorted(rows))}" for classes, rows in sorted(used.items())]
+    return "maneuver classes (lateral x longitudinal): " + "; ".join(parts)
 
 
 def horizon_headers(results):
