@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from benchmark import registry
-from benchmark.errors import BenchError
+from benchmark.errors import BenchError, UnknownName
 
 DEFAULT_DATASET = "sim-us101"
 
@@ -138,10 +138,13 @@ def cmd_plot(args):
     from benchmark.predictions import load_predictions
     from benchmark.results import load_results
 
+    figures = registry.names("figure")          # registered by model packages (bench.figures)
+    if args.kind not in ("rmse", "curves", "heatmap", "attention", *figures):
+        raise UnknownName("figure", args.kind, ["rmse", "curves", "heatmap", "attention", *figures])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    if args.kind in ("rmse", "threshold", "curves"):
+    if args.kind in ("rmse", "curves", *figures):
         runs = Path(args.runs)
         results = load_results(runs) if runs.is_dir() else []
         if not results:
@@ -152,7 +155,8 @@ def cmd_plot(args):
             elif args.kind == "curves":
                 written += plots.plot_curves(group, out / f"curves__{group_basename(key)}")
             else:
-                written += plots.plot_threshold(group, out / f"threshold__{group_basename(key)}", split=args.split)
+                figure = registry.load("figure", args.kind)
+                written += figure(group, out / f"{args.kind}__{group_basename(key)}", split=args.split)
     else:
         if not args.result:
             raise BenchError(f"bench plot {args.kind}: needs --result RESULT.json")
@@ -269,7 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     rs.set_defaults(func=cmd_rescore)
 
     rp = sub.add_parser("reproduce", help="the BAT paper's experiment suites")
-    rp.add_argument("suite", help="table1 | table2 | table3 | threshold | fraction")
+    rp.add_argument("suite", help="table1 | table2 | a suite of the bench.suites group (table3, threshold, fraction)")
     rp.add_argument("--dataset", default=DEFAULT_DATASET)
     rp.add_argument("--data-dir")
     rp.add_argument("--protocol", default="bat2024")
@@ -283,9 +287,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=cmd_reproduce)
 
-    pl = sub.add_parser("plot", help="figures: rmse | curves | heatmap | attention | threshold (PNG and PDF)")
-    pl.add_argument("kind", choices=("rmse", "curves", "heatmap", "attention", "threshold"))
-    pl.add_argument("--runs", default="runs", help="results directory (rmse, curves, threshold)")
+    pl = sub.add_parser("plot", help="figures: rmse | curves | heatmap | attention, or a registered one such as "
+                        "threshold (PNG and PDF)")
+    pl.add_argument("kind", help="rmse | curves | heatmap | attention | a figure of the bench.figures group")
+    pl.add_argument("--runs", default="runs", help="results directory (rmse, curves, registered figures)")
     pl.add_argument("--result", help="one result JSON with stored predictions (heatmap, attention)")
     pl.add_argument("--sample", type=int, help="test sample index (default: picked by --rule)")
     pl.add_argument("--rule", default="lane-change", help="sample choice: lane-change | keep | any")

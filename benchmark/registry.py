@@ -6,7 +6,9 @@ Built-ins register in this package's pyproject.toml exactly as a third-party pac
     mymodel = "mypackage.module:MyPredictor"      # a benchmark.contracts.Predictor subclass
 
 Groups: `bench.models` (Predictor subclasses), `bench.datasets` (DatasetAdapter subclasses),
-`bench.protocols` (Protocol instances).
+`bench.protocols` (Protocol instances), `bench.suites` (`benchmark.reproduce.Suite` objects for
+`bench reproduce`), `bench.figures` (callables figure(results, out, split) -> [paths] for `bench plot`,
+drawn from one group of stored results).
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ from importlib.metadata import entry_points
 
 from benchmark.errors import BenchError, UnknownName
 
-GROUPS = {"model": "bench.models", "dataset": "bench.datasets", "protocol": "bench.protocols"}
+GROUPS = {"model": "bench.models", "dataset": "bench.datasets", "protocol": "bench.protocols",
+          "suite": "bench.suites", "figure": "bench.figures"}
 
 
 @cache
@@ -55,8 +58,17 @@ def _check(kind, name, obj):
     from benchmark.data.base import DatasetAdapter
     from benchmark.protocol import Protocol
 
-    expected = {"model": Predictor, "dataset": DatasetAdapter, "protocol": Protocol}[kind]
-    ok = isinstance(obj, expected) if kind == "protocol" else isinstance(obj, type) and issubclass(obj, expected)
+    if kind == "figure":
+        if not callable(obj):
+            raise BenchError(f"figure '{name}' is registered as {obj!r}, not a callable")
+        return
+    if kind == "suite":
+        from benchmark.reproduce import Suite
+        expected = Suite
+    else:
+        expected = {"model": Predictor, "dataset": DatasetAdapter, "protocol": Protocol}[kind]
+    instance = kind in ("protocol", "suite")
+    ok = isinstance(obj, expected) if instance else isinstance(obj, type) and issubclass(obj, expected)
     if not ok:
         raise BenchError(f"{kind} '{name}' is registered as {obj!r}, not a {expected.__name__}")
 

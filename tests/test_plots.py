@@ -114,24 +114,6 @@ def test_plot_rmse_refuses_mixed_datasets(tmp_path):
         plots.plot_rmse([make_result()], tmp_path / "x", split="merged")
 
 
-def test_plot_threshold_uses_radius_options_and_the_default(tmp_path):
-    results = [make_result("bat", {"radius_ft": "0"}), make_result("bat"),
-               make_result("bat", {"radius_ft": 50.0}), make_result("cv")]
-    assert list(plots.threshold_results(results)) == [0.0, 25.0, 50.0]     # plain bat = its 25 ft default
-    assert_figure_files(plots.plot_threshold(results, tmp_path / "threshold"), "threshold")
-
-
-def test_plot_threshold_needs_two_thresholds(tmp_path):
-    with pytest.raises(BenchError, match="at least two radius_ft values.*found: 50"):
-        plots.plot_threshold([make_result("bat", {"radius_ft": "50"}), make_result("cv")], tmp_path / "t")
-    with pytest.raises(BenchError, match="two bat results with radius_ft = 0"):
-        plots.plot_threshold([make_result("bat", {"radius_ft": "0"}),
-                              make_result("bat", {"radius_ft": 0}, seed=1)], tmp_path / "t")
-    with pytest.raises(BenchError, match="differ in more than radius_ft"):
-        plots.plot_threshold([make_result("bat", {"radius_ft": "0"}),
-                              make_result("bat", {"radius_ft": "50"}, seed=1)], tmp_path / "t")
-
-
 def test_pick_sample_takes_first_lane_change_with_neighbours_and_full_future():
     arrays = make_arrays()
     assert plots.pick_sample(arrays) == 2            # 1 has 2 neighbours, 3 a cut future

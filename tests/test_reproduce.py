@@ -3,7 +3,7 @@
 import json
 
 from benchmark.cli import main
-from benchmark.reproduce import ABLATIONS, BASELINES, suite_configs
+from benchmark.reproduce import BASELINES, suite_configs
 from benchmark.runner import RunConfig
 
 
@@ -11,9 +11,6 @@ def test_suite_configurations():
     base = RunConfig(models=[], dataset="d", protocol="bat2024")
     table1 = suite_configs("table1", base)
     assert [c.models for c in table1] == [BASELINES, ["bat"]] and table1[1].train_fraction == 0.25
-    assert suite_configs("table3", base)[0].models == ABLATIONS
-    assert [c.sets["bat.radius_ft"] for c in suite_configs("threshold", base)] == ["0", "25", "50"]
-    assert [c.train_fraction for c in suite_configs("fraction", base)] == [0.25, 0.5, 1.0]
     assert all(c.protocol == "bat2024" and c.dataset == "d" for c in table1)
 
 
