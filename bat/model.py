@@ -94,12 +94,15 @@ from benchmark.training import NetOutput, TensorBatch
 NETWORK_VERSION = "2"
 NUM_BEHAVIOUR_FEATURES = 9      # degree, closeness, eigenvector, BLE x3, BIE x3 (bat.graph)
 NUM_MEASURES = len(graph.MEASURES)
-CORRELATION_LIMIT = 0.99        # BAT's |correlation| bound: keeps 1 - r^2 away from 0 in float32
 GRAPH_RULES = ("scene", "grid")
 OUTPUT_FRAMES = ("polar", "cartesian")
 ROW_FEATURES = "bat.graph"      # name of the cached per-row scene measures in Batch.row_features
 AHEAD = math.pi / 2             # theta of "straight ahead" (reading 1): the polar means' origin
 ANGLE_SCALE = 0.1               # the decoder's angle output is in units of 0.1 rad (reading 1)
+# BAT's own bound on |rho| (rho = RHO_BOUND * tanh): keeps 1 - rho^2 away from 0 in float32. It is
+# tighter than benchmark.training.RHO_LIMIT (the shared head of the CS-LSTM family) and kept apart
+# from it: BAT's trained outputs depend on it, so making them one value is a modelling change.
+RHO_BOUND = 0.99
 
 
 @dataclass(frozen=True)
@@ -375,7 +378,7 @@ class ManeuverDecoder(nn.Module):
 def cartesian_gaussian(raw: Tensor, unit: float) -> tuple[Tensor, Tensor, Tensor]:
     """raw (..., 5) -> mu (..., 2) m, sigma (..., 2) m, rho (...): the first implementation's head."""
     return (unit * raw[..., :2], unit * torch.exp(raw[..., 2:4].clamp(-9.0, 5.0)),
-            CORRELATION_LIMIT * torch.tanh(raw[..., 4]))
+            RHO_BOUND * torch.tanh(raw[..., 4]))
 
 
 def polar_gaussian(raw: Tensor, unit: float) -> tuple[Tensor, Tensor, Tensor]:
@@ -383,14 +386,14 @@ def polar_gaussian(raw: Tensor, unit: float) -> tuple[Tensor, Tensor, Tensor]:
     (m, rad), correlation (...)."""
     mean = torch.stack([unit * F.softplus(raw[..., 0]), AHEAD + ANGLE_SCALE * raw[..., 1]], -1)
     sigma = torch.stack([unit * torch.exp(raw[..., 2].clamp(-9.0, 5.0)), torch.exp(raw[..., 3].clamp(-12.0, 1.0))], -1)
-    return mean, sigma, CORRELATION_LIMIT * torch.tanh(raw[..., 4])
+    return mean, sigma, RHO_BOUND * torch.tanh(raw[..., 4])
 
 
 def polar_to_cartesian(mean: Tensor, sigma: Tensor, corr: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """A polar Gaussian's Cartesian point (rho cos theta, rho sin theta) and its linearised spread.
 
     Covariance J S J^T with J = d(x, y)/d(rho, theta) at the mean; returns mu (..., 2), sigma (..., 2)
-    and the correlation (...), bounded by CORRELATION_LIMIT. Only the point is exact.
+    and the correlation (...), bounded by RHO_BOUND. Only the point is exact.
     """
     r, th = mean[..., 0], mean[..., 1]
     c, s = torch.cos(th), torch.sin(th)
@@ -400,7 +403,7 @@ def polar_to_cartesian(mean: Tensor, sigma: Tensor, corr: Tensor) -> tuple[Tenso
     vyy = (s * sr) ** 2 + (c * st) ** 2 + 2 * corr * c * s * sr * st
     vxy = c * s * (sr ** 2 - st ** 2) + corr * sr * st * (c ** 2 - s ** 2)
     sx, sy = vxx.clamp(min=1e-12).sqrt(), vyy.clamp(min=1e-12).sqrt()
-    rho = (vxy / (sx * sy)).clamp(-CORRELATION_LIMIT, CORRELATION_LIMIT)
+    rho = (vxy / (sx * sy)).clamp(-RHO_BOUND, RHO_BOUND)
     return torch.stack([r * c, r * s], -1), torch.stack([sx, sy], -1), rho
 
 

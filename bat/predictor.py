@@ -107,10 +107,15 @@ class BAT(TorchPredictor):
     """BAT, model E: behaviour-, interaction-, priority- and position-aware modules, polar frame."""
 
     name = "bat"
+    in_default_run = True
     description = "BAT (Liao et al. 2024), implemented from the paper: model E, all modules, polar frame"
     version = NETWORK_VERSION
     option_defaults = {"radius_ft": 25.0, "graph": "scene", "output_frame": "polar", "neighbour_behaviour": True,
                        "loss": "nll+rmse", **_SIZE_DEFAULTS}
+    # small layers for the registry-driven contract check (benchmark.testing.check_predictor)
+    tiny_options = {**TorchPredictor.tiny_options, "position_embedding": "8", "behaviour_embedding": "4",
+                    "behaviour_hidden": "6", "interaction_hidden": "10", "position_hidden": "12",
+                    "priority_hidden": "14", "fusion_size": "16", "decoder_hidden": "16"}
     # which modules exist; the ablation subclasses change these
     coordinates = "polar"
     output_frame = "polar"
@@ -204,6 +209,7 @@ class BATCartesian(BAT):
     the decoder's Gaussians."""
 
     name = "bat-cartesian"
+    in_default_run = False
     description = "BAT ablation A: Cartesian instead of polar coordinates"
     coordinates = "cartesian"
 
@@ -212,6 +218,7 @@ class BATNoBehaviour(BAT):
     """Ablation B: no behaviour-aware module (no graph features, no behaviour LSTM)."""
 
     name = "bat-nobehavior"
+    in_default_run = False
     description = "BAT ablation B: without the behaviour-aware module"
     use_behaviour = False
 
@@ -224,6 +231,7 @@ class BATNoInteraction(BAT):
     priority module either; neighbours still shape the behaviour features through the graph."""
 
     name = "bat-nointeraction"
+    in_default_run = False
     description = "BAT ablation C: without the interaction-aware (and so the priority-aware) module"
     use_interaction = False
     use_priority = False
@@ -233,6 +241,7 @@ class BATNoPriority(BAT):
     """Ablation D: no priority-aware module; the neighbour encodings are max-pooled directly."""
 
     name = "bat-nopriority"
+    in_default_run = False
     description = "BAT ablation D: without the priority-aware module (plain max-pooling)"
     use_priority = False
 

@@ -1,12 +1,14 @@
-"""BAT's experiment suites for `bench reproduce` (entry-point group `bench.suites`).
+"""The BAT paper's experiment suites for `bench reproduce` (entry-point group `bench.suites`).
 
+- table1 / table2: every baseline and BAT, plus BAT trained on 25 % of the training split, under
+  the protocol given on the command line (default bat2024), so that all rows share one protocol.
 - table3: the ablations A-E of the paper's Table 3, plus BAT "as first implemented": each of
   the four switches of P1-P4 alone (so the audit can say what each one does) and all four together
   (`bat.predictor.FIRST_IMPLEMENTATION`); the paper's reported ablations appended to the table.
 - threshold: BAT with the graph distance threshold r = 0 / 25 / 50 ft (the paper's Fig. 2).
 - fraction: BAT on 25 / 50 / 100 % of the training split.
 
-Every BAT run of these suites uses the protocol `bat2024` (3 lateral x 3 longitudinal maneuver
+Every run of table3, threshold and fraction uses the protocol `bat2024` (3 lateral x 3 longitudinal maneuver
 classes, the paper's; P5 of bat.predictor), whatever `--protocol` says; dataset, seed, profile and
 other `--set` options come from the command line.
 """
@@ -22,6 +24,7 @@ from benchmark.reproduce import Suite
 from benchmark.runner import RunConfig
 
 PROTOCOL = "bat2024"
+BASELINES = ["cv", "immkf", "slstm", "cslstm", "cslstm-m", "bat"]
 ABLATIONS = ["bat-cartesian", "bat-nobehavior", "bat-nointeraction", "bat-nopriority", "bat"]
 THRESHOLDS_FT = (0, 25, 50)
 FRACTIONS = (0.25, 0.5, 1.0)
@@ -33,6 +36,10 @@ def _bat(base: RunConfig, **changes) -> RunConfig:
 
 def _with(base: RunConfig, options: dict) -> dict:
     return dict(base.sets, **{f"bat.{k}": str(v) for k, v in options.items()})
+
+
+def comparison_configs(base: RunConfig) -> list[RunConfig]:
+    return [dataclasses.replace(base, models=BASELINES), dataclasses.replace(base, models=["bat"], train_fraction=0.25)]
 
 
 def table3_configs(base: RunConfig) -> list[RunConfig]:
@@ -62,6 +69,7 @@ def reported_ablations(key: tuple, fmt: str) -> str:
     return text if fmt == "tex" else f"### Reported ablations\n\n{text}"
 
 
+COMPARISON = Suite("every baseline and BAT, plus BAT on 25 % of the training split", comparison_configs)
 TABLE3 = Suite("BAT's ablations A-E and BAT as first implemented (protocol bat2024)", table3_configs,
                reported_ablations)
 THRESHOLD = Suite("BAT with graph distance thresholds 0 / 25 / 50 ft (protocol bat2024)", threshold_configs)

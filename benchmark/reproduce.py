@@ -1,8 +1,7 @@
 """`bench reproduce SUITE`: the BAT paper's experiment suites under one stated protocol.
 
-Built in: table1 / table2, every baseline and BAT, plus BAT trained on 25 % of the training split.
-Suites that belong to one model live in its package and register as `Suite` objects in the
-entry-point group `bench.suites` (BAT's table3, threshold and fraction: `bat.suites`). Each suite
+Suites register as `Suite` objects in the entry-point group `bench.suites`; those of the BAT paper
+(table1, table2, table3, threshold, fraction) live in `bat.suites`. Each suite
 writes its results, the leaderboard tables (with the paper's reported rows, labelled "reported"),
 and paired-bootstrap comparisons against the best model, and states protocol and profile in every
 caption.
@@ -10,7 +9,6 @@ caption.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,8 +17,6 @@ from benchmark.audit import best_vs_rest, render_comparisons
 from benchmark.errors import UnknownName
 from benchmark.leaderboard import group_basename, group_results, write_leaderboards
 from benchmark.runner import RunConfig, run
-
-BASELINES = ["cv", "immkf", "slstm", "cslstm", "cslstm-m", "bat"]
 
 
 @dataclass(frozen=True)
@@ -37,22 +33,12 @@ class Suite:
     extra: Callable[[tuple, str], str] | None = None
 
 
-def _comparison(base: RunConfig) -> list[RunConfig]:
-    return [dataclasses.replace(base, models=BASELINES), dataclasses.replace(base, models=["bat"], train_fraction=0.25)]
-
-
-BUILTIN = {name: Suite("every baseline and BAT, plus BAT on 25 % of the training split", _comparison)
-           for name in ("table1", "table2")}
-
-
 def suite(name: str) -> Suite:
-    """A built-in or registered suite; UnknownName lists them all."""
+    """A registered suite; UnknownName lists them all."""
     from benchmark import registry
 
-    if name in BUILTIN:
-        return BUILTIN[name]
     if name not in registry.names("suite"):
-        raise UnknownName("suite", name, sorted(set(BUILTIN) | set(registry.names("suite"))))
+        raise UnknownName("suite", name, registry.names("suite"))
     return registry.load("suite", name)
 
 

@@ -37,6 +37,8 @@ from tqdm.auto import tqdm
 from benchmark import converge
 from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet, random_fraction
 from benchmark.errors import BenchError
+from benchmark.files import atomic_write
+from benchmark.prefetch import prefetch
 
 PHASES = ("mse", "nll")
 PROFILES = ("quick", "paper", "converge")
@@ -390,12 +392,13 @@ class TorchPredictor(Predictor):
         self.network.train()
         rng = np.random.default_rng([self.context.seed, epoch])
         n_batches = _batch_count(len(train), hp["batch_size"], hp["max_train_batches"])
-        batches = train.batches(hp["batch_size"], shuffle=True, rng=rng)
+        batches = prefetch(islice(train.batches(hp["batch_size"], shuffle=True, rng=rng), n_batches),
+                           TensorBatch.from_batch, self.device)    # gathered ahead in a background thread
         bar = tqdm(total=n_batches, desc=f"{self.name} epoch {epoch + 1}/{hp['epochs']} {phase}",
                    disable=not self.context.progress, leave=False, unit="batch")
         total, count = 0.0, 0
-        for i, batch in enumerate(islice(batches, n_batches)):
-            loss = self.train_step(TensorBatch.from_batch(batch, self.device), optimizer, phase, hp["grad_clip"])
+        for i, batch in enumerate(batches):
+            loss = self.train_step(batch, optimizer, phase, hp["grad_clip"])
             if scheduler is not None:
                 scheduler.step(epoch + (i + 1) / n_batches)
             total, count = total + loss * len(batch), count + len(batch)
@@ -463,9 +466,8 @@ class TorchPredictor(Predictor):
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "converge_state": converge_state,
         }
-        tmp = path.with_suffix(".tmp")
-        torch.save(blob, tmp)
-        tmp.replace(path)  # atomic: a kill leaves the previous checkpoint or the new one
+        with atomic_write(path) as fh:     # a kill leaves the previous checkpoint or the new one
+            torch.save(blob, fh)
 
     def _resume(self, path, fingerprint, optimizer, scheduler, run) -> int:
         """Restore a checkpoint if one exists; returns the number of epochs already done."""

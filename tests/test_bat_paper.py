@@ -303,11 +303,13 @@ def test_first_implementation_options_give_the_first_network_back():
 
 
 def test_network_version_keys_the_results():
-    from benchmark.results import config_key
+    from benchmark.results import code_identity, config_key
 
     assert BAT.version == NETWORK_VERSION != "1"
     args = ("bat", "ngsim", {}, "quick", 0, "fp", {}, 1.0)
-    assert config_key(*args, BAT.version) != config_key(*args)
+    first = {**code_identity(BAT, None), "model": "1"}
+    assert code_identity(BAT, None)["model"] == NETWORK_VERSION
+    assert config_key(*args, code_identity(BAT, None)) != config_key(*args, first)
 
 
 def test_behaviour_vectors_are_the_behaviour_lstms_final_state():

@@ -2,8 +2,9 @@
 
 import json
 
+from bat.suites import BASELINES
 from benchmark.cli import main
-from benchmark.reproduce import BASELINES, suite_configs
+from benchmark.reproduce import suite_configs
 from benchmark.runner import RunConfig
 
 
