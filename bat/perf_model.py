@@ -1,40 +1,139 @@
-"""BAT's figures for `bench perf` (entry point `bat` of `bench.perf`): training and inference
-samples/s beside CS-LSTM's, and BAT's prefetched training loop on real batches.
+"""BAT's figures for `bench perf` (entry point `bat` of `bench.perf`).
 
-Both models are timed by `benchmark.perf_tools.neural_perf_figures` on the same synthetic batches
-with their quick-profile batch sizes and published layer sizes. CS-LSTM is loaded through the model
-registry (`cslstm`), so this package does not import the baselines; without it registered, BAT's
-figures come without a comparison.
+- "bat training" / "bat inference": the paper's BAT (network version 2) on synthetic batches that
+  carry its scene-graph measures (here the per-frame measures of each sample's own vehicles,
+  attached before the clock starts, as the runner attaches the memory-mapped cache), so its graph
+  costs one torch window step per batch; "bat (first implementation)": the same batches without
+  them and `FIRST_IMPLEMENTATION` options, which build the grid graph with numpy inside every
+  forward pass. Both carry CS-LSTM's samples/s on the same batches as baseline (ratio = BAT /
+  CS-LSTM). Training figures time network compute (forward, loss, backward, clipping, Adam step)
+  on tensors built before the clock; inference figures time `predict` on numpy batches.
+- "bat scene-graph features build": the one-off build of the per-row scene measures
+  (`bat.graph.scene_measures`) of a generated track table, reported apart from training.
+- BAT's prefetched training loop on real batches (`benchmark.perf_tools.pipeline_run`), for the
+  paper's BAT and the first implementation.
+
+CS-LSTM is loaded through the model registry (`cslstm`), so this package does not import the
+baselines; without it registered, BAT's figures come without a comparison. Every figure's note
+says when the machine was loaded (1-minute load average above its core count).
 """
 
 from __future__ import annotations
 
-from bat.predictor import BAT
+import os
+import time
+import warnings
+
+import numpy as np
+import torch
+
+from bat import graph
+from bat.model import ROW_FEATURES
+from bat.predictor import BAT, FIRST_IMPLEMENTATION
 from benchmark import registry
+from benchmark.contracts import ArraySampleSet, Batch
 from benchmark.perf import Figure, PerfSettings
-from benchmark.perf_tools import generated_split, neural_perf_figures, pipeline_figures, pipeline_run
+from benchmark.perf_tools import generated_split, make_model, pipeline_figures, pipeline_run, synchronise
+from benchmark.protocol import Protocol
+from benchmark.testing import synthetic_batch
 
 COMPARED_WITH = "cslstm"
+FIRST = "bat (first implementation)"
 
 
-def bat_perf_figures(n_samples: int = 1024, seed: int = 0, **kwargs) -> list[Figure]:
-    """Figures "bat training", "bat inference" (with CS-LSTM's rate as baseline, ratio = BAT / CS-LSTM),
-    then "cslstm training", "cslstm inference". kwargs go to `neural_perf_figures` (protocol, device, options).
-    """
-    classes = [BAT] + ([registry.model(COMPARED_WITH)] if COMPARED_WITH in registry.names("model") else [])
-    figures = neural_perf_figures(classes, n_samples=n_samples, seed=seed, **kwargs)
-    if len(classes) == 1:
-        return figures
-    ours, theirs = figures[:2], figures[2:]
-    compared = [Figure(f.name, f.value, f.unit, baseline=o.value, ratio=f.value / o.value,
-                       note=f"baseline: {o.name}, same batches")
-                for f, o in zip(ours, theirs, strict=True)]
-    return compared + theirs
+def load_note() -> str | None:
+    """'measured under load (...)' when the 1-minute load average exceeds the number of cores."""
+    load, cores = os.getloadavg()[0], os.cpu_count() or 1
+    return f"measured under load (1-minute load average {load:.1f} on {cores} cores)" if load > cores else None
+
+
+def batch_measures(batch: Batch, radius_m: float = graph.DEFAULT_RADIUS_M) -> np.ndarray:
+    """(B, 1+G, H, 3) float32 per-frame graph measures of each sample's own vehicles (ego first)."""
+    pos, present = graph.batch_nodes(batch.hist, batch.nbrs, batch.nbr_mask)
+    dist, edges = graph.adjacency(pos, present, radius_m)
+    measures = np.stack([edges.sum(-1), graph.closeness_centrality(dist, edges, present),
+                         graph.eigenvector_centrality(dist, edges)], -1)
+    return measures.transpose(0, 2, 1, 3).astype(np.float32)
+
+
+def throughput(model, batches: list[Batch]) -> tuple[float, float]:
+    """(training, inference) samples/s of a built `model` over `batches` (one untimed warm-up each)."""
+    from benchmark.training import TensorBatch
+
+    hp = model.settings()
+    optimizer = torch.optim.Adam(model.network.parameters(), lr=hp["lr"])
+    tensors = [TensorBatch.from_batch(b, model.device) for b in batches]
+    n = sum(len(b) for b in batches)
+    model.network.train()
+    model.train_step(tensors[0], optimizer, "nll", hp["grad_clip"])
+    started = time.perf_counter()
+    for inputs in tensors:
+        model.train_step(inputs, optimizer, "nll", hp["grad_clip"])
+    synchronise(model.device)
+    train = n / (time.perf_counter() - started)
+    model.predict(batches[0])
+    started = time.perf_counter()
+    for batch in batches:
+        model.predict(batch)
+    return train, n / (time.perf_counter() - started)
+
+
+def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
+                     protocol: Protocol | None = None) -> list[Figure]:
+    """"bat training" / "bat inference" and the first implementation's, beside CS-LSTM's (same batches)."""
+    protocol = protocol or Protocol()
+    data = synthetic_batch(n_samples, protocol, seed)
+    data.row_features = {ROW_FEATURES: batch_measures(data)}
+    plain = Batch(**{**data.__dict__, "row_features": {}})
+    runs = [("bat", BAT, {}, data), (FIRST, BAT, FIRST_IMPLEMENTATION, plain)]
+    if COMPARED_WITH in registry.names("model"):
+        runs.append((COMPARED_WITH, registry.model(COMPARED_WITH), {}, plain))
+    rates = {}
+    for label, cls, options, batch in runs:
+        model = make_model(cls, protocol, device, seed, options)
+        batches = list(ArraySampleSet(batch).batches(model.settings()["batch_size"]))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rates[label] = throughput(model, batches)
+    note = load_note()
+    figures = []
+    for label, _, _, _ in runs:
+        for i, what in enumerate(("training", "inference")):
+            value = rates[label][i]
+            if label != COMPARED_WITH and COMPARED_WITH in rates:
+                base = rates[COMPARED_WITH][i]
+                detail = f"baseline: {COMPARED_WITH} {what}, same {n_samples} synthetic samples"
+                figures.append(Figure(f"{label} {what}", value, "samples/s", baseline=base, ratio=value / base,
+                                      note="; ".join(filter(None, [detail, note]))))
+            else:
+                figures.append(Figure(f"{label} {what}", value, "samples/s", note=note))
+    return figures
+
+
+def feature_build_figures(rows: int = 300_000, seed: int = 0) -> list[Figure]:
+    """Seconds and rows/s of the one-off scene-graph build for a generated track table (r = 25 ft)."""
+    from benchmark.perf import synthetic_tracks
+    from benchmark.windowing import build_index
+
+    tracks, _ = build_index(synthetic_tracks(rows, seed), Protocol())
+    started = time.perf_counter()
+    graph.scene_measures(tracks.recording, tracks.frame, tracks.pos, graph.DEFAULT_RADIUS_M)
+    seconds = time.perf_counter() - started
+    n = len(tracks.frame)
+    note = load_note()
+    return [Figure(f"bat scene-graph features build, once per dataset ({n:,} generated raw rows, r = 25 ft)",
+                   seconds, "s", note=note),
+            Figure("bat scene-graph features build rate", n / seconds, "raw rows/s", note=note)]
 
 
 def bat_perf(settings: PerfSettings, n_batches: int = 30) -> list[Figure]:
     """The `bat` group."""
     figures = bat_perf_figures(seed=settings.seed, device=settings.device)
+    figures += feature_build_figures(seed=settings.seed)
     data, label = generated_split(seed=settings.seed)
     figures += pipeline_figures(BAT, pipeline_run(BAT, data, n_batches, settings.seed, settings.device), label)
+    first = pipeline_run(BAT, data, n_batches, settings.seed, settings.device, options=FIRST_IMPLEMENTATION)
+    figures += [Figure(f.name.replace(BAT.name, FIRST, 1), f.value, f.unit, f.baseline, f.ratio,
+                       f.note and f.note.replace(f"baseline: {BAT.name} ", f"baseline: {FIRST} "))
+                for f in pipeline_figures(BAT, first, label)]
     return figures

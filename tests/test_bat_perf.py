@@ -1,0 +1,21 @@
+"""BAT's `bench perf` figures: the paper's BAT and the first implementation beside CS-LSTM, and the
+one-off scene-graph build, on tiny inputs (a smoke test: the figures exist and are well formed)."""
+
+from bat.perf_model import FIRST, bat_perf_figures, feature_build_figures
+from benchmark.perf import groups
+
+
+def test_bat_perf_figures_compare_both_bats_with_cslstm_on_the_same_batches():
+    figures = {f.name: f for f in bat_perf_figures(n_samples=40)}
+    for name in ("bat training", "bat inference", f"{FIRST} training", f"{FIRST} inference"):
+        fig = figures[name]
+        assert fig.unit == "samples/s" and fig.value > 0 and fig.baseline > 0
+        assert fig.ratio == fig.value / fig.baseline and "baseline: cslstm" in fig.note
+    assert "cslstm training" in figures
+    assert "bat" in groups()
+
+
+def test_feature_build_is_reported_apart():
+    seconds, rate = feature_build_figures(rows=20_000)
+    assert seconds.unit == "s" and seconds.value > 0 and "once per dataset" in seconds.name
+    assert rate.unit == "raw rows/s" and rate.value > 0
