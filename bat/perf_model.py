@@ -126,7 +126,7 @@ def feature_build_figures(rows: int = 300_000, seed: int = 0) -> list[Figure]:
             Figure("bat scene-graph features build rate", n / seconds, "raw rows/s", note=note)]
 
 
-def bat_perf(settings: PerfSettings, n_batches: int = 30) -> list[Figure]:
+def bat_perf(settings: PerfSettings, n_batches: int = 20) -> list[Figure]:
     """The `bat` group."""
     figures = bat_perf_figures(seed=settings.seed, device=settings.device)
     figures += feature_build_figures(seed=settings.seed)

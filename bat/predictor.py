@@ -38,6 +38,7 @@ from bat import graph
 from bat.model import GRAPH_RULES, NETWORK_VERSION, OUTPUT_FRAMES, ROW_FEATURES, BATConfig, BATNetwork
 from benchmark.contracts import Batch, FitContext, RowFeatureSpec
 from benchmark.errors import BenchError
+from benchmark.options import Option
 from benchmark.scoring import RHO_FLOOR_M
 from benchmark.training import (
     QUICK_SCHEDULE,
@@ -112,6 +113,10 @@ class BAT(TorchPredictor):
     version = NETWORK_VERSION
     option_defaults = {"radius_ft": 25.0, "graph": "scene", "output_frame": "polar", "neighbour_behaviour": True,
                        "loss": "nll+rmse", **_SIZE_DEFAULTS}
+    option_specs = {"radius_ft": Option(float, low=0), **{name: Option(int, low=1) for name in _SIZE_DEFAULTS},
+                    "graph": Option(str, choices=GRAPH_RULES), "output_frame": Option(str, choices=OUTPUT_FRAMES),
+                    "neighbour_behaviour": Option(bool), "loss": Option(str, choices=LOSSES),
+                    **{alias: Option(bool, help="alias of neighbour_behaviour") for alias in OPTION_ALIASES}}
     # small layers for the registry-driven contract check (benchmark.testing.check_predictor)
     tiny_options = {**TorchPredictor.tiny_options, "position_embedding": "8", "behaviour_embedding": "4",
                     "behaviour_hidden": "6", "interaction_hidden": "10", "position_hidden": "12",

@@ -6,9 +6,10 @@ Built-ins register in this package's pyproject.toml exactly as a third-party pac
     mymodel = "mypackage.module:MyPredictor"      # a benchmark.contracts.Predictor subclass
 
 Groups: `bench.models` (Predictor subclasses), `bench.datasets` (DatasetAdapter subclasses),
-`bench.protocols` (Protocol instances), `bench.suites` (`benchmark.reproduce.Suite` objects for
-`bench reproduce`), `bench.figures` (callables figure(results, out, split) -> [paths] for `bench plot`,
-drawn from one group of stored results).
+`bench.protocols` (Protocol instances), `bench.analyses` (benchmark.analyses.Analysis subclasses, run
+by `bench analyze NAME`), `bench.suites` (`benchmark.reproduce.Suite` objects for `bench reproduce`),
+`bench.figures` (callables figure(results, out, split) -> [paths] for `bench plot`, drawn from one
+group of stored results).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from importlib.metadata import entry_points
 from benchmark.errors import BenchError, UnknownName
 
 GROUPS = {"model": "bench.models", "dataset": "bench.datasets", "protocol": "bench.protocols",
-          "suite": "bench.suites", "figure": "bench.figures"}
+          "analysis": "bench.analyses", "suite": "bench.suites", "figure": "bench.figures"}
 
 
 @cache
@@ -54,6 +55,7 @@ def load(kind: str, name: str):
 
 
 def _check(kind, name, obj):
+    from benchmark.analyses import Analysis
     from benchmark.contracts import Predictor
     from benchmark.data.base import DatasetAdapter
     from benchmark.protocol import Protocol
@@ -66,7 +68,7 @@ def _check(kind, name, obj):
         from benchmark.reproduce import Suite
         expected = Suite
     else:
-        expected = {"model": Predictor, "dataset": DatasetAdapter, "protocol": Protocol}[kind]
+        expected = {"model": Predictor, "dataset": DatasetAdapter, "protocol": Protocol, "analysis": Analysis}[kind]
     instance = kind in ("protocol", "suite")
     ok = isinstance(obj, expected) if instance else isinstance(obj, type) and issubclass(obj, expected)
     if not ok:

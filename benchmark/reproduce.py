@@ -16,7 +16,7 @@ from pathlib import Path
 from benchmark.audit import best_vs_rest, render_comparisons
 from benchmark.errors import UnknownName
 from benchmark.leaderboard import group_basename, group_results, write_leaderboards
-from benchmark.runner import RunConfig, run
+from benchmark.runner import RunConfig, run, validate
 
 
 @dataclass(frozen=True)
@@ -49,8 +49,11 @@ def suite_configs(name: str, base: RunConfig) -> list[RunConfig]:
 
 def reproduce(name: str, base: RunConfig, tables_dir: Path, n_boot: int = 1000) -> list[Path]:
     chosen = suite(name)
+    configs = chosen.configs(base)
+    for cfg in configs:                  # every setting of every run checked before the first trains
+        validate(cfg)
     results = []
-    for cfg in chosen.configs(base):
+    for cfg in configs:
         results += run(cfg)
     tables_dir = Path(tables_dir)
     written = write_leaderboards(results, tables_dir)

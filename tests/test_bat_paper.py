@@ -214,7 +214,7 @@ def test_row_feature_spec_only_for_the_scene_rule_and_keyed_by_radius():
     assert spec.params != make_model(BAT, radius_ft=50).row_feature_specs()[0].params
     assert make_model(BAT, graph="grid").row_feature_specs() == []
     assert make_model(BATNoBehaviour).row_feature_specs() == []
-    with pytest.raises(BenchError, match="graph='ring'"):
+    with pytest.raises(BenchError, match="graph.*ring"):
         make_model(BAT, graph="ring")
 
 

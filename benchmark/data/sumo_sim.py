@@ -58,6 +58,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass
@@ -689,6 +690,7 @@ class SimUs101Adapter(DatasetAdapter):
     version = "2"
     needs_data_dir = False
     option_names = ("minutes", "seed", "noise")
+    rate_hz = 10.0
 
     def files(self, data_dir, options):
         directory = self._ensure_simulated(data_dir, options, progress=True)
@@ -709,23 +711,31 @@ class SimUs101Adapter(DatasetAdapter):
         _, seed, noise = self.parse_options(options)
         directory = self._ensure_simulated(data_dir, options, progress)
         data = NgsimAdapter().load(directory, {}, progress=progress)
-        data.meta = json.loads((directory / "meta.json").read_text())
+        data.meta = _read_meta(directory / "meta.json")
         if noise == "ngsim":
             data.tracks = with_tracking_noise(data.tracks, seed)
         data.meta["noise"] = noise
         return data
 
+    def check_options(self, options: dict) -> None:
+        self.parse_options(options)
+
     @staticmethod
     def parse_options(options: dict) -> tuple[float, int, str]:
-        """(minutes, seed, noise) from `--set` values (strings or numbers)."""
-        try:
-            minutes = float(options.get("minutes", DEFAULT_MINUTES))
-            seed = int(options.get("seed", 0))
-        except (TypeError, ValueError):
-            raise BenchError(f"sim-us101: --set minutes=<number> seed=<integer>, got {options}") from None
-        noise = str(options.get("noise", DEFAULT_NOISE))
-        if noise not in NOISE_OPTIONS:
-            raise BenchError(f"sim-us101: --set noise={noise}: expected one of {', '.join(NOISE_OPTIONS)}")
+        """(minutes, seed, noise) from `--set` values (strings or numbers), by the core's parser."""
+        from benchmark.options import Option
+
+        declared = {"minutes": Option(float, low=0, above=True), "seed": Option(int, low=0, high=2 ** 32 - 1),
+                    "noise": Option(str, choices=NOISE_OPTIONS)}
+        defaults = {"minutes": DEFAULT_MINUTES, "seed": 0, "noise": DEFAULT_NOISE}
+        values = {}
+        for key, option in declared.items():
+            value = options.get(key, defaults[key])
+            try:
+                values[key] = option.parse(value)
+            except ValueError as exc:
+                raise BenchError(f"sim-us101: --set {key}={value}: {exc}") from None
+        minutes, seed, noise = values["minutes"], values["seed"], values["noise"]
         periods(minutes)  # validates
         return minutes, seed, noise
 
@@ -740,6 +750,10 @@ class SimUs101Adapter(DatasetAdapter):
         else:
             directory = Path(data_dir)
         meta_path = directory / "meta.json"
+        if meta_path.is_file() and data_dir is None and _read_meta(meta_path, strict=False) is None:
+            # a simulation cached by the suite itself: simulate it again
+            print(f"bench: warning: {meta_path}: unreadable; simulating the data again", file=sys.stderr)
+            shutil.rmtree(directory)
         if meta_path.is_file():
             _check_matches(meta_path, minutes, seed, version)
             return directory
@@ -759,8 +773,24 @@ def with_tracking_noise(tracks: pd.DataFrame, seed: int) -> pd.DataFrame:
     return tracks.assign(x=x, y=y, lane=ngsim_lane(x, y).astype(np.int64))
 
 
+def _read_meta(meta_path: Path, strict: bool = True) -> dict | None:
+    """The simulation's meta.json; if unreadable, BadInput naming it (strict) or None."""
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        if not isinstance(meta, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        if not strict:
+            return None
+        if isinstance(exc, json.JSONDecodeError):
+            raise BadInput(meta_path, f"not valid JSON ({exc.msg}); not a sim-us101 meta.json",
+                           line=exc.lineno, column=exc.colno) from None
+        raise BadInput(meta_path, f"unreadable sim-us101 meta.json ({getattr(exc, 'strerror', None) or exc})") from None
+    return meta
+
+
 def _check_matches(meta_path: Path, minutes: float, seed: int, version: str) -> None:
-    meta = json.loads(meta_path.read_text())
+    meta = _read_meta(meta_path)
     found = (meta.get("minutes"), meta.get("seed"), meta.get("sumo_version"), meta.get("model_hash"))
     if found != (minutes, seed, version, model_hash()):
         raise BadInput(meta_path, f"holds minutes={found[0]} seed={found[1]} SUMO {found[2]} model {found[3]}; "
