@@ -305,8 +305,9 @@ def scene_measures(recording: np.ndarray, frame: np.ndarray, pos: np.ndarray, ra
     out = np.zeros((R, len(MEASURES)))
     if R == 0 or radius_m == 0:
         return out.astype(np.float32)
-    _, frame_key = np.unique(np.stack([np.asarray(recording, np.int64), np.asarray(frame, np.int64)], 1),
-                             axis=0, return_inverse=True)
+    frame = np.asarray(frame, np.int64)
+    combined = np.asarray(recording, np.int64) * (int(frame.max()) - int(frame.min()) + 1) + (frame - frame.min())
+    _, frame_key = np.unique(combined, return_inverse=True)
     frame_key = frame_key.reshape(-1)
     order = np.lexsort((pos[:, 1], frame_key))
     key_s, pos_s = frame_key[order], pos[order]
