@@ -19,7 +19,7 @@ import dataclasses
 
 from bat.predictor import FIRST_IMPLEMENTATION
 from benchmark.audit import captioned_table
-from benchmark.leaderboard import REPORTED_AS, read_reported
+from benchmark.leaderboard import read_reported, reported_as
 from benchmark.reproduce import Suite
 from benchmark.runner import RunConfig
 
@@ -56,8 +56,8 @@ def fraction_configs(base: RunConfig) -> list[RunConfig]:
 
 
 def reported_ablations(key: tuple, fmt: str) -> str:
-    """The paper's Table 3 rows for the group's dataset (as labelled in REPORTED_AS), not ranked."""
-    dataset_label = REPORTED_AS.get(key[0], ("", ""))[0]
+    """The paper's Table 3 rows for the group's dataset (its adapter's reported_as), not ranked."""
+    dataset_label = reported_as(key[0])[0] or ""
     rows = [r for r in read_reported("table3") if r["dataset"] == dataset_label]
     if not rows:
         return ""
