@@ -303,13 +303,14 @@ def test_first_implementation_options_give_the_first_network_back():
 
 
 def test_network_version_keys_the_results():
+    from benchmark import registry
     from benchmark.results import code_identity, config_key
 
     assert BAT.version == NETWORK_VERSION != "1"
     args = ("bat", "ngsim", {}, "quick", 0, "fp", {}, 1.0)
-    first = {**code_identity(BAT, None), "model": "1"}
-    assert code_identity(BAT, None)["model"] == NETWORK_VERSION
-    assert config_key(*args, code_identity(BAT, None)) != config_key(*args, first)
+    code = code_identity(BAT, registry.dataset("ngsim"))
+    assert code["model"] == NETWORK_VERSION
+    assert config_key(*args, code) != config_key(*args, {**code, "model": "1"})
 
 
 def test_behaviour_vectors_are_the_behaviour_lstms_final_state():
