@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from benchmark import registry
-from benchmark.errors import BenchError
+from benchmark.errors import BenchError, UnknownName
 
 DEFAULT_DATASET = "sim-us101"
 
@@ -165,10 +165,13 @@ def cmd_plot(args):
     from benchmark.predictions import load_predictions
     from benchmark.results import load_results, read_result
 
+    figures = registry.names("figure")          # registered by model packages (bench.figures)
+    if args.kind not in ("rmse", "curves", "heatmap", "attention", *figures):
+        raise UnknownName("figure", args.kind, ["rmse", "curves", "heatmap", "attention", *figures])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    if args.kind in ("rmse", "threshold", "curves"):
+    if args.kind in ("rmse", "curves", *figures):
         runs = Path(args.runs)
         results = load_results(runs) if runs.is_dir() else []
         if not results:
@@ -179,7 +182,8 @@ def cmd_plot(args):
             elif args.kind == "curves":
                 written += plots.plot_curves(group, out / f"curves__{group_basename(key)}")
             else:
-                written += plots.plot_threshold(group, out / f"threshold__{group_basename(key)}", split=args.split)
+                figure = registry.load("figure", args.kind)
+                written += figure(group, out / f"{args.kind}__{group_basename(key)}", split=args.split)
     else:
         if not args.result:
             raise BenchError(f"bench plot {args.kind}: needs --result RESULT.json")
@@ -342,15 +346,16 @@ def build_parser() -> argparse.ArgumentParser:
     rs.set_defaults(func=cmd_rescore)
 
     rp = sub.add_parser("reproduce", help="the BAT paper's experiment suites", parents=experiment("bat2024"))
-    rp.add_argument("suite", help="table1 | table2 | table3 | threshold | fraction")
+    rp.add_argument("suite", help="a suite of the bench.suites group (table1, table2, table3, threshold, fraction)")
     rp.add_argument("--out", help="results directory (default runs/reproduce-SUITE)")
     rp.add_argument("--tables", help="tables directory (default leaderboards/reproduce/SUITE)")
     rp.add_argument("--bootstrap", type=int, default=1000)
     rp.set_defaults(func=cmd_reproduce)
 
-    pl = sub.add_parser("plot", help="figures: rmse | curves | heatmap | attention | threshold (PNG and PDF)")
-    pl.add_argument("kind", choices=("rmse", "curves", "heatmap", "attention", "threshold"))
-    pl.add_argument("--runs", default="runs", help="results directory (rmse, curves, threshold)")
+    pl = sub.add_parser("plot", help="figures: rmse | curves | heatmap | attention, or a registered one such as "
+                        "threshold (PNG and PDF)")
+    pl.add_argument("kind", help="rmse | curves | heatmap | attention | a figure of the bench.figures group")
+    pl.add_argument("--runs", default="runs", help="results directory (rmse, curves, registered figures)")
     pl.add_argument("--result", help="one result JSON with stored predictions (heatmap, attention)")
     pl.add_argument("--sample", type=int, help="test sample index (default: picked by --rule)")
     pl.add_argument("--rule", default="lane-change", help="sample choice: lane-change | keep | any")
