@@ -29,15 +29,15 @@ def find_reported_dir() -> Path:
 
 REPORTED_DIR = find_reported_dir()
 
-# registered dataset -> dataset name in the paper's tables, and how to label those rows
-REPORTED_AS = {
-    "ngsim": ("NGSIM", "reported"),
-    "ngsim-mat": ("NGSIM", "reported"),
-    "highd": ("HighD", "reported"),
-    "round": ("RounD", "reported"),
-    "sim-us101": ("NGSIM", "reported on NGSIM"),
-    "commonroad": ("NGSIM", "reported on NGSIM"),
-}
+
+def reported_as(dataset: str) -> tuple:
+    """(dataset name in the paper's tables, row label) of a registered dataset, from its adapter's
+    `reported_as`; (None, None) when it declares none or is not registered here."""
+    from benchmark import registry
+
+    if dataset not in registry.names("dataset"):
+        return None, None
+    return registry.load("dataset", dataset).reported_as or (None, None)
 
 
 def group_results(results: list[dict]) -> dict:
@@ -98,7 +98,20 @@ def caption(results: list[dict], what: str, units: str) -> str:
     return (f"{what} on {r['dataset']} — protocol {p['name']} (error frame {p['error_frame']}, "
             f"horizon {p['horizon']}, mode {p['mode']}, t_h {p['hist_frames'] / p['rate_hz']:g} s, "
             f"t_f {p['fut_frames'] / p['rate_hz']:g} s), profile {r['profile']}, seed {r['seed']}; "
-            f"{units}; test samples per horizon N = {', '.join(map(str, n))}; models: {models}.")
+            f"{units}; test samples per horizon N = {', '.join(map(str, n))}; models: {models}; "
+            f"{maneuver_classes(results)}.")
+
+
+def maneuver_classes(results: list[dict]) -> str:
+    """Which maneuver classes (lateral x longitudinal, from each row's protocol) each row used; a row
+    uses them when it predicts maneuvers (its results carry a lateral accuracy)."""
+    used = defaultdict(set)
+    for r in results:
+        p = r["protocol"]
+        classes = f"{p['num_lat']} x {p['num_lon']}" if "lat_accuracy" in r["splits"]["overall"] else "none"
+        used[classes].add(label(r))
+    parts = [f"{classes} for {', '.join(sorted(rows))}" for classes, rows in sorted(used.items())]
+    return "maneuver classes (lateral x longitudinal): " + "; ".join(parts)
 
 
 def horizon_headers(results):
@@ -120,14 +133,14 @@ def overall_rows(results, key="rmse_m"):
 
 
 def reported_overall(dataset: str, n_horizons: int):
-    name, label = REPORTED_AS.get(dataset, (None, None))
+    name, label = reported_as(dataset)
     rows = [row for row in read_reported("table1") if row["dataset"] == name]
     return [[f"{row['model']} ({label})"] + [_num(row.get(f"rmse_{h}s")) for h in range(1, n_horizons + 1)]
             for row in rows]
 
 
 def reported_maneuver(dataset: str, n_horizons: int):
-    name, label = REPORTED_AS.get(dataset, (None, None))
+    name, label = reported_as(dataset)
     if name != "NGSIM":
         return []
     return [[row["split"], f"{row['model']} ({label})"]

@@ -47,14 +47,14 @@ def check_bridgeable(protocol, train: tuple, test: tuple) -> None:
     train, test: (dataset name, adapter, data_dir, options). Reads at most file headers.
     """
     sides = (("training", *train), ("test", *test))
-    pre_windowed = [bool(getattr(adapter, "prewindowed", False)) for _, _, adapter, _, _ in sides]
+    pre_windowed = [adapter.prewindowed for _, _, adapter, _, _ in sides]
     if protocol.split_rule == "from-file" and not all(pre_windowed):
         name = next(s[1] for s, pre in zip(sides, pre_windowed) if not pre)
         raise BenchError(f"protocol {protocol.name} takes splits and labels from pre-windowed files; "
                          f"{name} is not pre-windowed: cannot train on {train[0]} and test on {test[0]}")
     needs = lane_needs(protocol)
     for role, name, adapter, _, _ in sides:
-        if needs and not getattr(adapter, "has_lanes", True):
+        if needs and not adapter.has_lanes:
             raise BenchError(f"protocol {protocol.name} needs lane ids ({', '.join(needs)}) and the {role} "
                              f"dataset {name} has none: cannot train on {train[0]} and test on {test[0]} "
                              "(use a protocol without lanes, e.g. round2024)")

@@ -475,6 +475,7 @@ class NgsimMatAdapter(DatasetAdapter):
     option_names = ("location",)
     rate_hz = 10.0
     prewindowed = True
+    reported_as = ("NGSIM", "reported")
 
     def check_protocol(self, protocol) -> None:
         check_from_file(protocol)

@@ -131,6 +131,7 @@ class RoundAdapter(DatasetAdapter):
     description = "rounD roundabout drone data (NN_tracks.csv + metadata), motor vehicles, 10 Hz, no lanes"
     version = "1"
     option_names = ("recordings",)
+    reported_as = ("RounD", "reported")
     rate_hz = 10.0                 # resampled
     has_lanes = False
 
