@@ -9,8 +9,10 @@ predict the style from
   their BLE / BIE, `bat.graph`) of the ego over each of its test windows: per window the mean over
   the history frames of log1p(feature) (the model reads log1p too), then the mean over the
   vehicle's windows (9 numbers). They are computed by the predictor's `behaviour_inputs(batch)`
-  (B, H, 9) when it has one, else by `bat.graph` on the batch's ego and grid neighbours, BAT's
-  graph as first implemented, with BAT's distance threshold (`bat.radius_ft`, default 25 ft);
+  (B, H, 9) when it has one, else by BAT's own graph module (`bat.model.GraphFeatures` with the
+  model's graph rule, distance threshold and frame step, on the batch and its row features; no
+  training needed), else by `bat.graph` on the batch's ego and grid neighbours (the graph as first
+  implemented, `bat.radius_ft`, default 25 ft);
 - **learned behaviour vector**: a trained BAT's `behaviour_vectors(batch)` (B, D), the behaviour
   LSTM's final state, averaged over the vehicle's windows (D numbers); the BAT is the one
   `bench run` trains under the same dataset, protocol, profile and seed (its checkpoint is reused);
@@ -88,15 +90,32 @@ def window_graph_features(split, predictor=None, radius_m: float | None = None, 
     from bat import graph
 
     hook = getattr(predictor, "behaviour_inputs", None)
+    module = graph_module(predictor)
     parts = []
     for batch in split.batches(batch_size):
         if hook is not None:
             features = _as_numpy(hook(batch))
+        elif module is not None:             # BAT's own graph rule, from the batch's row features
+            from benchmark.training import TensorBatch
+
+            features = _as_numpy(module(TensorBatch.from_batch(batch))[:, 0])
         else:
             pos, present = graph.batch_nodes(batch.hist, batch.nbrs, batch.nbr_mask)
             features = graph.behaviour_features(pos, present, radius_m, split.protocol.dt)[:, :, 0]
         parts.append(np.log1p(np.maximum(features, 0.0)).mean(1))
     return np.concatenate(parts).astype(np.float64)
+
+
+def graph_module(predictor):
+    """BAT's graph-feature module (bat.model.GraphFeatures) for `predictor`'s configuration (its
+    graph rule, distance threshold and frame step; no training needed), or None for another model."""
+    if predictor is None or not hasattr(predictor, "config"):
+        return None
+    from bat.model import GraphFeatures
+
+    cfg = predictor.config()
+    rule = getattr(cfg, "graph_rule", None)
+    return None if rule is None else GraphFeatures(rule, cfg.radius_m, cfg.dt)
 
 
 def window_learned_vectors(split, predictor, batch_size: int = 1024) -> np.ndarray:
@@ -483,19 +502,31 @@ class BehaviourAnalysis(Analysis):
             learned = False
             notes.append(f"learned behaviour vector: not measured, model '{args.model}' has no "
                          "behaviour_vectors(batch)")
-        predictor, test = None, prep.splits["test"]
         if learned:
             predictor, _, splits, _, _ = fitted_model(cfg, args.model, prep)
-            test = splits["test"]
+        else:                                   # an untrained instance: its graph rule and row features
+            from benchmark.contracts import FitContext
+            from benchmark.runner import with_row_features
+
+            ctx = FitContext(protocol=prep.protocol, profile=cfg.profile, device=cfg.device, seed=cfg.seed,
+                             progress=cfg.progress, options=prep.model_options[args.model])
+            predictor = cls(ctx)
+            splits = with_row_features(predictor, prep.splits, prep.protocol, prep.meta, cfg)
+        test = splits["test"]
         options = prep.model_options[args.model]
         radius_ft = float(options.get("radius_ft", getattr(cls, "option_defaults", {}).get("radius_ft", 25.0)))
         radius_m = predictor.radius_m() if hasattr(predictor, "radius_m") else radius_ft * FT
         table = collect(data, test, predictor, radius_m, learned)
         report = probe_report(table, args.folds, args.bootstrap, args.seed)
         protocol = prep.protocol
-        graph_source = ("the trained model's behaviour_inputs" if hasattr(predictor, "behaviour_inputs") else
-                        f"bat.graph on the ego and its grid neighbours (BAT's graph as first implemented), r = "
-                        f"{radius_m / FT:g} ft")
+        module = graph_module(predictor)
+        if hasattr(predictor, "behaviour_inputs"):
+            graph_source = "the model's behaviour_inputs"
+        elif module is not None:
+            graph_source = f"BAT's GraphFeatures (graph rule {module.rule}, r = {module.radius_m / FT:g} ft)"
+        else:
+            graph_source = (f"bat.graph on the ego and its grid neighbours (BAT's graph as first implemented), "
+                            f"r = {radius_m / FT:g} ft")
         report |= {"dataset": args.dataset, "data_fingerprint": prep.meta["fingerprint"], "protocol": protocol.name,
                    "profile": args.profile, "model": args.model, "graph_features_from": graph_source, "notes": notes}
         counts = ", ".join(f"{c} {n}" for c, n in zip(report["classes"], report["class_counts"]))
