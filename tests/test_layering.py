@@ -13,9 +13,9 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("benchmark", "baselines", "bat")
 CORE = sorted((ROOT / "benchmark").rglob("*.py"))
 MODEL_MODULE = re.compile(r"^(baselines|bat)(\.[A-Za-z_]\w*)*$")
-# Being moved out of the core on another branch (BAT's suites and figures into bat/); the marks
-# go once that lands. (benchmark/perf.py passes since perf figures come from the bench.perf group.)
-BEING_FIXED = {"benchmark/reproduce.py", "benchmark/plots.py"}
+# Nothing left to move out of the core: perf figures come from the bench.perf group, BAT's suites
+# and figures from bench.suites and bench.figures.
+BEING_FIXED: set = set()
 
 
 def package_sources():
