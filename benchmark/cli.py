@@ -37,15 +37,29 @@ def check_device(device: str):
         raise BenchError(f"--device {device}: expected cpu or cuda[:N]")
 
 
+DEFAULT_RUN_SETS = {"test_stride": "10"}
+
+
 def cmd_run(args):
     from benchmark.leaderboard import render_group
     from benchmark.runner import RunConfig, run
 
     check_device(args.device)
-    models = [m.strip() for m in args.models.split(",") if m.strip()] if args.models is not None \
-        else registry.default_models()
+    sets = parse_sets(args.set)
+    if args.models is None:
+        # the default run is the 10-minute demo: the models that declare in_default_run, and every
+        # DEFAULT_RUN_SETS value the user did not set (scoring every window of the 45-minute world
+        # would take longer than the training)
+        models = registry.default_models()
+        sets = {**DEFAULT_RUN_SETS, **sets}
+        applied = [f"--set {k}={v}" for k, v in DEFAULT_RUN_SETS.items() if sets[k] == v]
+        print(f"default run: models {', '.join(models)}"
+              + (f"; {', '.join(applied)} (every 10th test window; --set test_stride=1 scores every window)"
+                 if applied else ""))
+    else:
+        models = [m.strip() for m in args.models.split(",") if m.strip()]
     cfg = RunConfig(models=models, dataset=args.dataset, data_dir=args.data_dir, protocol=args.protocol,
-                    sets=parse_sets(args.set), seed=args.seed, profile=args.profile, device=args.device,
+                    sets=sets, seed=args.seed, profile=args.profile, device=args.device,
                     out=Path(args.out), rebuild_cache=args.rebuild_cache, progress=not args.no_progress,
                     train_fraction=args.train_fraction, n_boot=args.bootstrap, force=args.force,
                     train_dataset=args.train_dataset, train_data_dir=args.train_data_dir,

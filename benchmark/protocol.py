@@ -47,8 +47,11 @@ class Protocol:
     split_fractions: tuple = (0.7, 0.8)
     # training windows: every train_stride-th window of the train split (by frame: frame % stride
     # == 0); consecutive windows one frame apart are near-duplicates. 1 = every window (reference).
-    # Validation and test keep every window.
+    # Validation keeps every window.
     train_stride: int = 1
+    # scored windows: every test_stride-th window of the test split (frame % test_stride == 0);
+    # 1 = every window (reference). The default run's demo scores every 10th (1 s apart).
+    test_stride: int = 1
     # neighbour slots: grid_lanes columns (left, same, right) x grid_cells longitudinal cells.
     # lane-grid: by lane id and dy (grid_cell_m cells over +-grid_range_m);
     # nearest-k: the neighbour_k nearest vehicles closer than neighbour_radius_m (Euclidean), column by
@@ -98,8 +101,10 @@ class Protocol:
     mode: str = "predicted"            # predicted | oracle | best-of-k
 
     def __post_init__(self):
-        if not (isinstance(self.train_stride, int) and self.train_stride >= 1):
-            raise BenchError(f"protocol field train_stride must be an integer >= 1, got {self.train_stride!r}")
+        for name in ("train_stride", "test_stride"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise BenchError(f"protocol field {name} must be an integer >= 1, got {value!r}")
 
     @property
     def hist_len(self) -> int:
@@ -205,7 +210,7 @@ FIELD_OPTIONS: dict[str, Option] = {
     "rate_hz": _POSITIVE, "downsample": _COUNT, "hist_frames": _COUNT, "fut_frames": _COUNT,
     "min_past_rows": Option(int, low=0), "min_future_frames": Option(int, low=0),
     "split_rule": Option(str, choices=("vehicle-id-fraction", "from-file")),
-    "train_stride": _COUNT,
+    "train_stride": _COUNT, "test_stride": _COUNT,
     "neighbour_layout": Option(str, choices=("lane-grid", "nearest-k")),
     "grid_lanes": _COUNT, "grid_cells": _COUNT, "grid_cell_m": _POSITIVE, "grid_range_m": _POSITIVE,
     "neighbour_radius_m": _POSITIVE, "neighbour_k": _COUNT, "neighbour_band_m": _POSITIVE,

@@ -792,13 +792,14 @@ class WindowedSplit(SampleSet):
 
 def split_sets(tracks: TrackArrays, index: SampleIndex, protocol: Protocol) -> dict:
     """{'train' | 'val' | 'test': WindowedSplit}; the train split keeps every
-    `protocol.train_stride`-th window (frame % train_stride == 0). The splits share one lane-centre
-    table."""
+    `protocol.train_stride`-th window (frame % train_stride == 0), the test split every
+    `protocol.test_stride`-th. The splits share one lane-centre table."""
     lanes = lane_centres(tracks)
     sets = {}
     for code, name in enumerate(SPLITS):
         positions = np.flatnonzero(index.split == code)
-        if name == "train" and protocol.train_stride > 1:
-            positions = positions[tracks.frame[index.row[positions]] % protocol.train_stride == 0]
+        stride = {"train": protocol.train_stride, "test": protocol.test_stride}.get(name, 1)
+        if stride > 1:
+            positions = positions[tracks.frame[index.row[positions]] % stride == 0]
         sets[name] = WindowedSplit(tracks, index, positions, protocol, lanes=lanes)
     return sets

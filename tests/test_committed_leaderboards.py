@@ -27,5 +27,7 @@ def test_committed_tables_rerender_byte_for_byte(tmp_path):
 def test_committed_results_cover_every_registered_model():
     from benchmark import registry
 
-    sim = {r["model"] for r in load_results(ROOT / "runs") if r["dataset"] == "sim-us101" and r["profile"] == "quick"}
-    assert sim == set(registry.names("model"))
+    results = load_results(ROOT / "runs")
+    assert {r["model"] for r in results} == set(registry.names("model"))     # every model somewhere
+    sim = {r["model"] for r in results if r["dataset"] == "sim-us101" and r["profile"] == "quick"}
+    assert sim >= set(registry.default_models())                             # the default run's table

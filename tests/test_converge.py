@@ -181,3 +181,16 @@ def test_a_converge_run_stores_its_training_report_in_the_result(ngsim_dir, tmp_
     training = stored["training"]
     assert training["profile"] == "converge" and training["stop_reason"] in ("converged", "capped")
     assert training["steps"] <= 8 and [c["step"] for c in training["curve"]][:2] == [2, 4]
+
+
+def test_test_stride_keeps_every_kth_frame_of_the_test_split_only(ngsim_dir):
+    from benchmark.data.ngsim import NgsimAdapter
+    from benchmark.windowing import build_index
+
+    tracks, index = build_index(NgsimAdapter().load(ngsim_dir, {}, progress=False), Protocol())
+    full = split_sets(tracks, index, Protocol())
+    strided = split_sets(tracks, index, Protocol(test_stride=4))
+    frames = tracks.frame[index.row[full["test"].positions]]
+    assert np.array_equal(strided["test"].positions, full["test"].positions[frames % 4 == 0])
+    for name in ("train", "val"):
+        assert np.array_equal(strided[name].positions, full[name].positions)
