@@ -159,6 +159,15 @@ def maneuver_rows(results):
     return rows
 
 
+def table_block(title: str, caption_text: str, headers, rows, fmt: str, tablefmt: str) -> str:
+    """One titled table with its caption: a Markdown section, or a LaTeX table environment."""
+    table = tabulate(rows, headers=headers, tablefmt=tablefmt, disable_numparse=True)
+    if fmt == "tex":
+        return (f"% {title}\n\\begin{{table}}[t]\n\\centering\n\\caption{{{_tex_escape(caption_text)}}}\n"
+                f"{_tex_bold(table)}\n\\end{{table}}\n")
+    return f"### {title}\n\n{caption_text}\n\n{table}\n"
+
+
 def render_group(results: list[dict], fmt: str, reference: str | None = None, n_boot: int = 1000) -> str:
     """The overall RMSE, maneuver-subset RMSE and NLL tables of one group, in `fmt`.
 
@@ -195,13 +204,7 @@ def render_single_seed_group(results: list[dict], fmt: str) -> str:
             for i in reversed(ends):
                 rows.insert(i + 1, n_row(rows[i][0], [rows[i][0], "N (test samples)"]))
         rows += [list(r[:first_value_col]) + [_fmt(v, digits) for v in r[first_value_col:]] for r in reported]
-        table = tabulate(rows, headers=headers, tablefmt=tablefmt, disable_numparse=True)
-        if fmt == "tex":
-            table = _tex_bold(table)
-            parts.append(f"% {title}\n\\begin{{table}}[t]\n\\centering\n\\caption{{{_tex_escape(cap)}}}\n"
-                         f"{table}\n\\end{{table}}\n")
-        else:
-            parts.append(f"### {title}\n\n{cap}\n\n{table}\n")
+        parts.append(table_block(title, cap, headers, rows, fmt, tablefmt))
 
     emit("RMSE per horizon (overall)", caption(results, "RMSE", "metres; reported rows are the paper's "
          "numbers under its own conventions, not ranked"), ["model"] + heads,
@@ -433,13 +436,7 @@ def render_seeded_group(results: list[dict], fmt: str, n_boot: int = 1000) -> st
     parts = []
 
     def emit(title, cap, headers, rows):
-        table = tabulate(rows, headers=headers, tablefmt=tablefmt, disable_numparse=True)
-        if fmt == "tex":
-            table = _tex_bold(table)
-            parts.append(f"% {title}\n\\begin{{table}}[t]\n\\centering\n\\caption{{{_tex_escape(cap)}}}\n"
-                         f"{table}\n\\end{{table}}\n")
-        else:
-            parts.append(f"### {title}\n\n{cap}\n\n{table}\n")
+        parts.append(table_block(title, cap, headers, rows, fmt, tablefmt))
 
     def bold_means(means):
         best = [min((m[c] for m in means if m[c] is not None), default=None) for c in range(n_h)]
