@@ -19,7 +19,10 @@ def test_core_perf_prints_every_core_figure_as_json(capsys):
                  "batch gathering",
                  "peak resident memory of this process"):
         assert sum(part in name for name in names) == 1, part
-    assert all(f["value"] > 0 and f["unit"] and math.isfinite(f["value"]) for f in figs)
+    assert all(f["unit"] and math.isfinite(f["value"]) and f["value"] >= 0 for f in figs)
+    # the memory a build adds above the process's earlier peak can be 0 (a test process that has
+    # already held more); every rate, time and size is positive
+    assert all(f["value"] > 0 for f in figs if "memory above its input" not in f["name"])
 
 
 def test_core_perf_text_lines(capsys):
