@@ -83,8 +83,19 @@ MODEL_NAMES = ("cv", "ca")
 LOG_2PI = np.log(2.0 * np.pi)
 
 
+class JSONTuples:
+    """to_dict / from_dict for a parameter dataclass whose tuple fields travel as JSON lists."""
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, values: dict):
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items()})
+
+
 @dataclass(frozen=True)
-class IMMParams:
+class IMMParams(JSONTuples):
     """Everything that defines the filter; pairs are (lateral, longitudinal).
 
     meas_std m, cv_accel_std m/s^2, ca_accel_step_std m/s^2 per step, stay_prob = diag(M) per model,
@@ -104,12 +115,6 @@ class IMMParams:
     init_probs: tuple = (0.5, 0.5)
     accel_tau: tuple = (2.0, 2.0)
 
-    def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, values: dict) -> IMMParams:
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items()})
 
 
 @dataclass(frozen=True)

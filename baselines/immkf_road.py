@@ -36,7 +36,7 @@ training subsample, minimising the NLL of the training futures under the combine
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import minimize
@@ -45,6 +45,7 @@ from baselines.immkf import (
     LOG_2PI,
     POSITION,
     STATE_DIM,
+    JSONTuples,
     combined_forecast,
     gaussian_log_density,
     imm_mix,
@@ -64,7 +65,7 @@ CHANGE_90_PERCENT = 3.8897        # w t at which a critically damped step respon
 
 
 @dataclass(frozen=True)
-class RoadParams:
+class RoadParams(JSONTuples):
     """Everything that defines the filter. Pairs are (lateral, longitudinal); lat_accel_std is
     (keep, change, cv); stay_prob is per mode in MODES order."""
 
@@ -81,13 +82,6 @@ class RoadParams:
     vel_std: tuple = (1.0, 10.0)
     accel_std: tuple = (0.5, 2.0)
     pos_prior_std: float = 10.0
-
-    def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, values: dict) -> RoadParams:
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items()})
 
 
 @dataclass(frozen=True)
