@@ -168,6 +168,20 @@ def transition_matrix(stay_prob) -> np.ndarray:
     return np.where(np.eye(k, dtype=bool), stay[:, None], off[:, None])
 
 
+def measurement_and_prior(params) -> tuple:
+    """R (2, 2) m^2, init_probs (K,) normalised, prior_offset (6,) and P0 (6, 6) of a parameter
+    record with meas_std, init_probs, vel_mean, pos_prior_std, vel_std and accel_std."""
+    R = np.diag(np.square(params.meas_std)).astype(float)
+    offset = np.zeros(STATE_DIM)
+    offset[[1, 4]] = params.vel_mean
+    prior_std = np.empty(STATE_DIM)
+    prior_std[[0, 3]] = params.pos_prior_std
+    prior_std[[1, 4]] = params.vel_std
+    prior_std[[2, 5]] = params.accel_std
+    probs = np.asarray(params.init_probs, dtype=float)
+    return R, probs / probs.sum(), offset, np.diag(prior_std ** 2)
+
+
 def build_system(params: IMMParams, dt: float) -> IMMSystem:
     """The IMM matrices of `params` at a step of `dt` seconds."""
     blocks = [kinematic_blocks(dt, tau) for tau in params.accel_tau]      # lateral, longitudinal
@@ -177,16 +191,8 @@ def build_system(params: IMMParams, dt: float) -> IMMSystem:
                   for m in MODEL_NAMES])
     H = np.zeros((2, STATE_DIM))
     H[0, 0] = H[1, 3] = 1.0
-    R = np.diag(np.square(params.meas_std)).astype(float)
-    offset = np.zeros(STATE_DIM)
-    offset[[1, 4]] = params.vel_mean
-    prior_std = np.empty(STATE_DIM)
-    prior_std[[0, 3]] = params.pos_prior_std
-    prior_std[[1, 4]] = params.vel_std
-    prior_std[[2, 5]] = params.accel_std
-    probs = np.asarray(params.init_probs, dtype=float)
-    return IMMSystem(F, Q, H, R, transition_matrix(params.stay_prob), probs / probs.sum(), offset,
-                     np.diag(prior_std ** 2), float(dt))
+    R, probs, offset, P0 = measurement_and_prior(params)
+    return IMMSystem(F, Q, H, R, transition_matrix(params.stay_prob), probs, offset, P0, float(dt))
 
 
 # ----------------------------------------------------------------------------- batched filter

@@ -51,6 +51,7 @@ from baselines.immkf import (
     imm_mix,
     inv_2x2,
     matvec,
+    measurement_and_prior,
     mixture_log_density,
     mode_update,
     moment_priors,
@@ -131,16 +132,8 @@ def build_system(params: RoadParams, dt: float) -> RoadSystem:
         else:
             F[k, 3:5, 3:5] = cv2
             Q[k, 3:5, 3:5] = np.outer(gain2, gain2) * params.lon_accel_std ** 2
-    R = np.diag(np.square(params.meas_std)).astype(float)
-    offset = np.zeros(STATE_DIM)
-    offset[[1, 4]] = params.vel_mean
-    prior_std = np.empty(STATE_DIM)
-    prior_std[[0, 3]] = params.pos_prior_std
-    prior_std[[1, 4]] = params.vel_std
-    prior_std[[2, 5]] = params.accel_std
-    probs = np.asarray(params.init_probs, dtype=float)
-    return RoadSystem(F, Q, G, R, transition_matrix(params.stay_prob), probs / probs.sum(), offset,
-                      np.diag(prior_std ** 2), float(dt))
+    R, probs, offset, P0 = measurement_and_prior(params)
+    return RoadSystem(F, Q, G, R, transition_matrix(params.stay_prob), probs, offset, P0, float(dt))
 
 
 # ----------------------------------------------------------------------------- lane targets
