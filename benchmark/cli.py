@@ -40,6 +40,26 @@ def check_device(device: str):
 DEFAULT_RUN_SETS = {"test_stride": "10"}
 
 
+def default_jobs() -> int:
+    """Worker processes of the default run: two one-thread workers on a machine with two cores or
+    more (on 2 cores they finish the six models about a third sooner than one two-thread process)."""
+    from benchmark.sweep import cores
+
+    return min(2, cores())
+
+
+def run_jobs(cfg, jobs: int) -> list[dict]:
+    """The models of `cfg` in `jobs` worker processes, through the sweep's local executor."""
+    from benchmark.sweep import run_in_workers
+
+    unsupported = [flag for flag, on in (("--force", cfg.force), ("--rebuild-cache", cfg.rebuild_cache),
+                                         ("--train-dataset", cfg.train_dataset is not None)) if on]
+    if unsupported:
+        raise BenchError(f"--jobs {jobs}: not with {', '.join(unsupported)} (give --jobs 1)")
+    print(f"running {len(cfg.models)} models in {jobs} worker processes; each model's output in {cfg.out}/logs/")
+    return run_in_workers(cfg, jobs, progress=cfg.progress)
+
+
 def cmd_run(args):
     from benchmark.leaderboard import render_group
     from benchmark.runner import RunConfig, run
@@ -64,7 +84,11 @@ def cmd_run(args):
                     train_fraction=args.train_fraction, n_boot=args.bootstrap, force=args.force,
                     train_dataset=args.train_dataset, train_data_dir=args.train_data_dir,
                     train_sets=parse_sets(args.train_set))
-    results = run(cfg)
+    if args.jobs is not None and args.jobs < 1:
+        raise BenchError(f"--jobs {args.jobs}: expected 1 or more")
+    serial_only = cfg.force or cfg.rebuild_cache or cfg.train_dataset is not None
+    jobs = args.jobs or (default_jobs() if args.models is None and not serial_only else 1)
+    results = run_jobs(cfg, jobs) if jobs > 1 and len(models) > 1 else run(cfg)
     print(render_group(results, "md"))
     if cfg.profile == "quick":
         print("note: profile 'quick' gives every neural model the same 320-step smoke-test budget; they are far "
@@ -302,6 +326,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--bootstrap", type=int, default=200, help="bootstrap resamples for the 95%% interval")
     r.add_argument("--rebuild-cache", action="store_true")
     r.add_argument("--force", action="store_true", help="redo models whose results already exist")
+    r.add_argument("--jobs", type=int, help="worker processes, one model each at a time, threads split between "
+                   "them (default: 2 for the default run on 2+ cores, else 1); same results as --jobs 1")
     r.set_defaults(func=cmd_run)
 
     an = sub.add_parser("analyze", help="a registered analysis (bench.analyses), e.g. behaviour; "

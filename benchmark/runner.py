@@ -36,7 +36,10 @@ from benchmark.scoring import SampleScores, score_batch, summarise
 from benchmark.storage import check_writable_dir
 from benchmark.windowing import split_sets
 
-EVAL_BATCH = 2048
+# Test samples per predict call. Each sample's prediction does not depend on the batch it is in
+# (the same bits at 256 and 2,048); the mixture models score faster in small batches: on 2 cores
+# CS-LSTM(M) predicted 1.46x and BAT 1.87x faster at 256 than at 2,048 samples per call.
+EVAL_BATCH = 256
 
 
 @dataclass

@@ -526,6 +526,22 @@ def run_sweep(sweep: Sweep, dry_run: bool = False, progress: bool = True) -> lis
     return outcomes
 
 
+def run_in_workers(cfg, jobs: int, progress: bool = True) -> list[dict]:
+    """`bench run --jobs N`: the models of RunConfig `cfg` as the cells of a local sweep with `jobs`
+    worker processes (same result files as the serial `run`; each model's output goes to its log
+    under cfg.out/logs). Returns the result dicts in the order of cfg.models."""
+    from benchmark.results import read_result
+
+    spec = {"models": list(cfg.models), "datasets": [cfg.dataset], "seeds": [cfg.seed], "set": dict(cfg.sets),
+            "protocol": cfg.protocol, "profile": cfg.profile, "device": cfg.device,
+            "train_fraction": cfg.train_fraction}
+    if cfg.data_dir is not None:
+        spec["data_dir"] = cfg.data_dir
+    sweep = Sweep(cells=expand(spec), out=Path(cfg.out), n_boot=cfg.n_boot, workers=jobs)
+    run_sweep(sweep, progress=progress)
+    return [read_result(p.path) for p in plan(sweep)]
+
+
 def log_path(sweep: Sweep, p: Plan) -> Path:
     return sweep.log_dir / f"{p.path.stem}.log"
 

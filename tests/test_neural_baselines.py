@@ -75,6 +75,18 @@ def test_prediction_satisfies_the_contract(cls):
         assert pred.lat_probs is None and pred.mode_maneuvers is None
 
 
+@pytest.mark.parametrize("cls", MODELS)
+def test_a_samples_prediction_does_not_depend_on_its_batch(cls):
+    """The runner scores in batches of EVAL_BATCH: predicting 12 samples at once or in batches of
+    5 and 7 gives the same bits (so the batch size is a speed choice, not a numerical one)."""
+    model = make(cls).fit(TRAIN, VAL)
+    whole = model.predict(TEST_BATCH)
+    data = ArraySampleSet(TEST_BATCH)
+    parts = [model.predict(data.gather(np.arange(a, b))) for a, b in ((0, 5), (5, 12))]
+    for field in ("mu", "sigma", "rho", "probs"):
+        np.testing.assert_array_equal(np.concatenate([getattr(p, field) for p in parts]), getattr(whole, field))
+
+
 def test_maneuver_classes_come_from_the_protocol():
     protocol = PROTOCOL.replace(num_lon=3, accel_ratio=1.25)
     train = synthetic_split(32, protocol, seed=1)

@@ -147,6 +147,23 @@ def test_failing_cell_is_reported_and_others_finish(ngsim_dir, tmp_path, capsys)
     assert "== failed" in next((out / "logs").glob("*cv*seed1.log")).read_text()
 
 
+def test_bench_run_jobs_equals_serial_runs(serial, tmp_path, capsys):
+    """`bench run --jobs 2` runs its models as sweep cells: the same files as one `bench run` per model."""
+    out = tmp_path / "jobs"
+    sets = [a for k, v in IMM.items() for a in ("--set", f"{k}={v}")]
+    common = ["--dataset", "ngsim", "--data-dir", str(serial / "ngsim"), "--out", str(out), "--bootstrap", "20",
+              "--no-progress"] + sets
+    for seed in (0, 1):
+        assert main(["run", "--models", "cv,immkf", "--seed", str(seed), "--jobs", "2"] + common) == 0
+    printed = capsys.readouterr().out
+    assert "running 2 models in 2 worker processes" in printed and "| cv" in printed
+    assert_same_results(out, serial / "runs")
+    assert main(["run", "--models", "cv,immkf", "--jobs", "0"] + common) == 2
+    assert "--jobs 0: expected 1 or more" in capsys.readouterr().err
+    assert main(["run", "--models", "cv,immkf", "--jobs", "2", "--force"] + common) == 2
+    assert "not with --force" in capsys.readouterr().err
+
+
 def test_ray_local_cluster_equals_serial_runs(serial, tmp_path, capsys):
     ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'bat-bench[ray]')")
     try:
