@@ -128,26 +128,38 @@ def _step_label(step: int, dt_s: float) -> str:
 # ---------------------------------------------------------------------------- RMSE vs horizon
 
 def plot_rmse(results: list[dict], out: Path, split: str = "overall") -> list[Path]:
-    """RMSE (m) against horizon (s), one line per model / variant, 95 % bootstrap band.
+    """RMSE (m) against horizon (s), one line per model / variant, with its 95 % band.
 
     `results` are `bench run` result dicts of one (dataset, protocol, profile) group; `out` is
-    the path stem, `.png` and `.pdf` are written. Returns the two paths.
+    the path stem, `.png` and `.pdf` are written. A configuration stored with one seed is drawn
+    with its bootstrap band over test vehicles; one with several seeds, on the overall split, as
+    the mean over its seeds with the two-level band over seeds and test vehicles (the seed-aware
+    leaderboard's `seed_bootstrap`); on a maneuver split, one line per seed. Returns the two paths.
     """
+    from benchmark.leaderboard import seed_bootstrap, seed_cells, seeds_text
+
     dataset, protocol_name, profile = _one_group(results, "RMSE plot")
-    several_seeds = len({r["seed"] for r in results}) > 1
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for result in sorted(results, key=lambda r: (label(r), r["seed"])):
-        horizons = np.asarray(result["horizons_s"], float)
-        rmse, low, high = _rmse_and_band(result, split)
-        name = f"{label(result)}, seed {result['seed']}" if several_seeds else label(result)
-        line, = ax.plot(horizons, rmse, marker="o", label=name)
-        ax.fill_between(horizons, low, high, color=line.get_color(), alpha=0.2, lw=0)
+    pooled = False
+    for name, cell in sorted(seed_cells(results).items()):
+        horizons = np.asarray(cell[0]["horizons_s"], float)
+        if len(cell) > 1 and split == "overall":
+            rmse, low, high = (np.asarray(v, float) for v in seed_bootstrap(cell))
+            lines = [(f"{name}, mean of {seeds_text([r['seed'] for r in cell])} seeds", rmse, low, high)]
+            pooled = True
+        else:
+            lines = [(f"{name}, seed {r['seed']}" if len(cell) > 1 else name, *_rmse_and_band(r, split))
+                     for r in cell]
+        for text, rmse, low, high in lines:
+            line, = ax.plot(horizons, rmse, marker="o", label=text)
+            ax.fill_between(horizons, low, high, color=line.get_color(), alpha=0.2, lw=0)
     ax.set(xlabel="prediction horizon (s)", ylabel="RMSE (m)",
            title=f"RMSE against horizon ({split} test set)")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    ax.legend(title="model (band: 95 % bootstrap CI)", fontsize=8)
-    caption = (f"{_context(dataset, protocol_name)}, profile {profile}; split {split}; "
+    band = "95 % interval over test vehicles" + (" and seeds where several" if pooled else "")
+    ax.legend(title=f"model (band: {band})", fontsize=8)
+    caption = (f"{_context(dataset, protocol_name)}, profile {profile}; split {split}; band: {band}; "
                f"{_rmse_rule(results[0])}")
     return _save(fig, out, caption)
 

@@ -172,3 +172,28 @@ def test_plot_curves_draws_every_trained_result_and_skips_filters(tmp_path):
 def test_plot_curves_needs_a_recorded_curve(tmp_path):
     with pytest.raises(BenchError, match="no result holds a training curve"):
         plots.plot_curves([make_result("cv")], tmp_path / "x")
+
+
+def test_plot_rmse_pools_seeds_with_the_two_level_band(tmp_path, monkeypatch):
+    """Three seeds of one model: one line, the mean over seeds, band = leaderboard.seed_bootstrap;
+    the single-seed model keeps its own vehicle band."""
+    from benchmark.leaderboard import seed_bootstrap
+    from tests.test_leaderboard_seeds import BAT, CV
+
+    axes = []
+    real_subplots = plots.plt.subplots
+
+    def recording_subplots(*args, **kwargs):
+        fig, ax = real_subplots(*args, **kwargs)
+        axes.append(ax)
+        return fig, ax
+
+    monkeypatch.setattr(plots.plt, "subplots", recording_subplots)
+    assert_figure_files(plots.plot_rmse(BAT + [CV], tmp_path / "seeds"), "seeds")
+    lines = {line.get_label(): line.get_ydata() for line in axes[0].get_lines()}
+    assert sorted(lines) == ["bat, mean of 3 (0–2) seeds", "cv"]
+    mean, low, high = seed_bootstrap(BAT)
+    np.testing.assert_allclose(lines["bat, mean of 3 (0–2) seeds"], mean)
+    np.testing.assert_allclose(lines["cv"], CV["splits"]["overall"]["rmse_m"])
+    bands = [c.get_paths()[0].vertices[:, 1] for c in axes[0].collections]
+    assert np.isclose(bands[0].min(), min(low)) and np.isclose(bands[0].max(), max(high))
