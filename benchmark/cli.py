@@ -327,7 +327,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rebuild-cache", action="store_true")
     r.add_argument("--force", action="store_true", help="redo models whose results already exist")
     r.add_argument("--jobs", type=int, help="worker processes, one model each at a time, threads split between "
-                   "them (default: 2 for the default run on 2+ cores, else 1); same results as --jobs 1")
+                   "them (default: 2 for the default run on 2+ cores, else 1); each worker trains with cores / N torch "
+                   "threads, and a neural training is reproducible bit for bit at the same thread count only")
     r.set_defaults(func=cmd_run)
 
     an = sub.add_parser("analyze", help="a registered analysis (bench.analyses), e.g. behaviour; "

@@ -196,5 +196,10 @@ def provenance() -> dict:
             versions[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
             versions[pkg] = None
-    return {"versions": versions, "python": sys.version.split()[0], "platform": platform.platform(),
-            "git_commit": git_commit()}
+    out = {"versions": versions, "python": sys.version.split()[0], "platform": platform.platform(),
+           "git_commit": git_commit()}
+    if "torch" in sys.modules:
+        # a torch training is reproducible bit for bit at the same intra-op thread count only
+        # (another count changes the order of the reductions, hence the trained network)
+        out["torch_threads"] = sys.modules["torch"].get_num_threads()
+    return out

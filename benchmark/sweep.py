@@ -528,8 +528,9 @@ def run_sweep(sweep: Sweep, dry_run: bool = False, progress: bool = True) -> lis
 
 def run_in_workers(cfg, jobs: int, progress: bool = True) -> list[dict]:
     """`bench run --jobs N`: the models of RunConfig `cfg` as the cells of a local sweep with `jobs`
-    worker processes (same result files as the serial `run`; each model's output goes to its log
-    under cfg.out/logs). Returns the result dicts in the order of cfg.models."""
+    worker processes, each with cores / N torch threads (the result files of the serial `run` at
+    that thread count; each model's output goes to its log under cfg.out/logs). Returns the
+    result dicts in the order of cfg.models."""
     from benchmark.results import read_result
 
     spec = {"models": list(cfg.models), "datasets": [cfg.dataset], "seeds": [cfg.seed], "set": dict(cfg.sets),
