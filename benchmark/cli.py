@@ -134,7 +134,7 @@ def cmd_list(args):
 
 
 def cmd_leaderboard(args):
-    from benchmark.leaderboard import write_leaderboards
+    from benchmark.leaderboard import folder_references, write_leaderboards
     from benchmark.results import load_results
 
     runs = Path(args.runs)
@@ -143,7 +143,9 @@ def cmd_leaderboard(args):
     results = load_results(runs)
     if not results:
         raise no_results(runs)
-    for path in write_leaderboards(results, Path(args.out), reference=args.reference, n_boot=args.bootstrap):
+    references = folder_references(Path(args.out)) if args.reference is None else {}
+    for path in write_leaderboards(results, Path(args.out), reference=args.reference, n_boot=args.bootstrap,
+                                   references=references):
         print(path)
 
 
@@ -371,7 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="stored results (default: the committed ones, re-rendered in place)")
     lb.add_argument("--out", default="leaderboards")
     lb.add_argument("--reference", metavar="MODEL",
-                    help="add a paired comparison of every model against MODEL, per horizon")
+                    help="add a paired comparison of every model against MODEL, per horizon (default: per "
+                    "profile from OUT/leaderboards.toml's [reference] table, if there is one)")
     lb.add_argument("--bootstrap", type=int, default=1000,
                     help="bootstrap draws for intervals over seeds and for paired comparisons")
     lb.set_defaults(func=cmd_leaderboard)

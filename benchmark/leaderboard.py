@@ -12,7 +12,7 @@ from pathlib import Path
 
 from tabulate import tabulate
 
-from benchmark.errors import BenchError
+from benchmark.errors import BenchError, one_line
 from benchmark.protocol import SUBSETS
 
 
@@ -237,11 +237,32 @@ def group_basename(key) -> str:
     return f"{dataset}__{safe_name(protocol)}__{profile}"
 
 
+SETTINGS_FILE = "leaderboards.toml"
+
+
+def folder_references(out_dir: Path) -> dict:
+    """{profile: reference model} from the tables folder's SETTINGS_FILE (its [reference] table), so
+    that re-rendering a folder in place reproduces its paired comparisons; {} without the file."""
+    import tomllib
+
+    path = Path(out_dir) / SETTINGS_FILE
+    if not path.exists():
+        return {}
+    try:
+        table = tomllib.loads(path.read_text()).get("reference", {})
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise BenchError(f"{path}: not valid TOML ({one_line(exc)})") from None
+    if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
+        raise BenchError(f"{path}: [reference] must map profile names to model labels, e.g. converge = \"bat\"")
+    return dict(table)
+
+
 def write_leaderboards(results: list[dict], out_dir: Path, reference: str | None = None,
-                       n_boot: int = 1000) -> list[Path]:
+                       n_boot: int = 1000, references: dict | None = None) -> list[Path]:
     """Write <dataset>__<protocol>__<profile>.md and .tex per group; return the paths.
 
-    With `reference`, groups that hold that model get a paired comparison against it."""
+    With `reference`, groups that hold that model get a paired comparison against it; without it,
+    `references` ({profile: model}, see `folder_references`) names one per profile."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     groups = group_results(results)
@@ -250,7 +271,8 @@ def write_leaderboards(results: list[dict], out_dir: Path, reference: str | None
         raise BenchError(f"--reference {reference}: no stored result of that model; models: {', '.join(found)}")
     written = []
     for key, group in groups.items():
-        ref = reference if reference is not None and any(_is_reference(r, reference) for r in group) else None
+        wanted = reference if reference is not None else (references or {}).get(key[2])
+        ref = wanted if wanted is not None and any(_is_reference(r, wanted) for r in group) else None
         for fmt in ("md", "tex"):
             path = out_dir / f"{group_basename(key)}.{fmt}"
             text = render_group(group, fmt, reference=ref, n_boot=n_boot)

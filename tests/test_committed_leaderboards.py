@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmark.leaderboard import write_leaderboards
+from benchmark.leaderboard import folder_references, write_leaderboards
 from benchmark.results import load_results
 
 ROOT = Path(__file__).resolve().parent.parent / "leaderboards"
@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parent.parent / "leaderboards"
 def test_committed_tables_rerender_byte_for_byte(tmp_path):
     results = load_results(ROOT / "runs")
     assert results, "leaderboards/runs holds no results"
-    written = write_leaderboards(results, tmp_path)
+    written = write_leaderboards(results, tmp_path, references=folder_references(ROOT))
     assert written
     for path in written:
         committed = ROOT / path.name

@@ -146,6 +146,29 @@ def test_leaderboard_cli_reference(tmp_path, capsys):
     assert "--reference nope: no stored result of that model" in capsys.readouterr().err
 
 
+def test_the_folders_settings_file_names_the_reference_per_profile(tmp_path, capsys):
+    """Without --reference, OUT/leaderboards.toml's [reference] table decides, per profile, which
+    groups get the paired table: a plain re-render of the folder reproduces it."""
+    runs, out = tmp_path / "runs", tmp_path / "tables"
+    runs.mkdir()
+    out.mkdir()
+    for r in BAT + [CV]:
+        (runs / f"{r['model']}{r['seed']}.json").write_text(json.dumps(r))
+    args = ["leaderboard", "--runs", str(runs), "--out", str(out), "--bootstrap", "50"]
+    assert main(args) == 0
+    assert "RMSE difference to" not in (out / "toy__deo2018__quick.md").read_text()
+    (out / "leaderboards.toml").write_text('[reference]\nquick = "bat"\n')
+    assert main(args) == 0
+    assert "RMSE difference to bat per horizon" in (out / "toy__deo2018__quick.md").read_text()
+    (out / "leaderboards.toml").write_text('[reference]\nconverge = "bat"\n')
+    assert main(args) == 0
+    assert "RMSE difference to" not in (out / "toy__deo2018__quick.md").read_text()
+    (out / "leaderboards.toml").write_text('[reference]\nquick = 3\n')
+    capsys.readouterr()
+    assert main(args) == 2
+    assert "leaderboards.toml: [reference] must map profile names to model labels" in capsys.readouterr().err
+
+
 def test_runner_per_vehicle_sums_add_up_to_the_split_sums(ngsim_dir, tmp_path):
     assert main(["run", "--models", "cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--out",
                  str(tmp_path / "r"), "--no-progress", "--bootstrap", "5"]) == 0
