@@ -476,11 +476,33 @@ def parse_options(options: dict, profile: str) -> dict:
     return settings
 
 
-class IMMKF(Predictor):
+class FittedFilterState:
+    """get_state / set_state of a fitted filter predictor: its `params` (a JSONTuples record of
+    class `params_class`), `settings` and `fit_report`, saved with the protocol's dt and refused
+    for another dt."""
+
+    params_class: type
+
+    def get_state(self) -> dict:
+        if self.params is None:
+            raise BenchError(f"{self.name}: nothing to save before fit")
+        return {"params": self.params.to_dict(), "dt": self.dt, "settings": dict(self.settings),
+                "fit_report": dict(self.fit_report)}
+
+    def set_state(self, state: dict) -> None:
+        if not np.isclose(state["dt"], self.dt):
+            raise BenchError(f"{self.name}: saved for dt = {state['dt']} s, protocol has dt = {self.dt} s")
+        self.params = self.params_class.from_dict(state["params"])
+        self.settings = dict(state["settings"])
+        self.fit_report = dict(state["fit_report"])
+
+
+class IMMKF(FittedFilterState, Predictor):
     """CV + CA interacting-multiple-model Kalman filter over the ego history (see module doc)."""
 
     name = "immkf"
     in_default_run = True
+    params_class = IMMParams
     description = "IMM Kalman filter (CV + CA), noise and switching fitted on the training split"
     option_specs = OPTION_SPECS
     tiny_options = {"fit_samples": "100", "max_evals": "40"}     # a short search for contract checks
@@ -544,15 +566,3 @@ class IMMKF(Predictor):
         return Prediction(mu=mean, sigma=sigma, rho=rho, probs=step_probs.mean(1),
                           extras={"step_probs": step_probs, "filtered_probs": filtered.mu, "point": point})
 
-    def get_state(self) -> dict:
-        if self.params is None:
-            raise BenchError("immkf: nothing to save before fit")
-        return {"params": self.params.to_dict(), "dt": self.dt, "settings": dict(self.settings),
-                "fit_report": dict(self.fit_report)}
-
-    def set_state(self, state: dict) -> None:
-        if not np.isclose(state["dt"], self.dt):
-            raise BenchError(f"immkf: saved for dt = {state['dt']} s, protocol has dt = {self.dt} s")
-        self.params = IMMParams.from_dict(state["params"])
-        self.settings = dict(state["settings"])
-        self.fit_report = dict(state["fit_report"])

@@ -45,6 +45,7 @@ from baselines.immkf import (
     LOG_2PI,
     POSITION,
     STATE_DIM,
+    FittedFilterState,
     JSONTuples,
     combined_forecast,
     gaussian_log_density,
@@ -331,10 +332,11 @@ def subsample(samples: SampleSet, limit: int, seed: int, name: str) -> Batch:
     return samples.gather(idx)
 
 
-class IMMKFRoad(Predictor):
+class IMMKFRoad(FittedFilterState, Predictor):
     """Road-aware IMM: lane keeping, lane changes left / right, CV and decaying acceleration."""
 
     name = "immkf-road"
+    params_class = RoadParams
     description = ("IMM Kalman filter with lane-keeping, lane-change left/right (to the lane centres), "
                    "CV and decaying-acceleration modes; noise, time constants and switching fitted")
     tiny_options = {"fit_samples": 64, "max_evals": 20}
@@ -388,18 +390,6 @@ class IMMKFRoad(Predictor):
         return {"modes": list(MODES), "params": self.params.to_dict(),
                 "change_duration_s": CHANGE_90_PERCENT * self.params.change_tau, "fit": dict(self.fit_report)}
 
-    def get_state(self) -> dict:
-        if self.params is None:
-            raise BenchError(f"{self.name}: nothing to save before fit")
-        return {"params": self.params.to_dict(), "dt": self.dt, "settings": dict(self.settings),
-                "fit_report": dict(self.fit_report)}
-
-    def set_state(self, state: dict) -> None:
-        if not np.isclose(state["dt"], self.dt):
-            raise BenchError(f"{self.name}: saved for dt = {state['dt']} s, protocol has dt = {self.dt} s")
-        self.params = RoadParams.from_dict(state["params"])
-        self.settings = dict(state["settings"])
-        self.fit_report = dict(state["fit_report"])
 
 
 def _lane_known(lane_centres, n) -> np.ndarray:
