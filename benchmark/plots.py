@@ -155,10 +155,10 @@ def plot_rmse(results: list[dict], out: Path, split: str = "overall") -> list[Pa
             ax.fill_between(horizons, low, high, color=line.get_color(), alpha=0.2, lw=0)
     ax.set(xlabel="prediction horizon (s)", ylabel="RMSE (m)",
            title=f"RMSE against horizon ({split} test set)")
-    ax.set_ylim(bottom=0)
+    ax.set_ylim(0, ax.get_ylim()[1] * 1.35)        # headroom: the legend sits above the curves
     ax.grid(alpha=0.3)
     band = "95 % interval over test vehicles" + (" and seeds where several" if pooled else "")
-    ax.legend(title=f"model (band: {band})", fontsize=8)
+    ax.legend(title=f"model (band: {band})", fontsize=8, loc="upper left")
     caption = (f"{_context(dataset, protocol_name)}, profile {profile}; split {split}; band: {band}; "
                f"{_rmse_rule(results[0])}")
     return _save(fig, out, caption)
