@@ -11,6 +11,19 @@ def _isolated_cache(tmp_path, monkeypatch):
 
 
 @pytest.fixture
+def one_thread():
+    """One torch thread for a test (modules that train use it for every test through
+    `pytestmark = pytest.mark.usefixtures("one_thread")`): on a 2-core machine thread contention only
+    slows the suite down."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
 def ngsim_dir(tmp_path):
     from tests.ngsim_fixture import standard_fixture
 

@@ -29,16 +29,7 @@ TINY = {"position_embedding": 8, "behaviour_embedding": 4, "behaviour_hidden": 6
 EGO_CELL = 19   # the grid cell around the ego itself (same lane, |dy| < 7.5 ft)
 DEO2018 = Protocol()
 # synthetic batches carry no cached scene measures: BAT falls back to their grid graph, with a warning
-pytestmark = pytest.mark.filterwarnings("ignore:BAT graph=scene")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread: the suite shares two cores, and thread contention only slows it down."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = [pytest.mark.filterwarnings("ignore:BAT graph=scene"), pytest.mark.usefixtures("one_thread")]
 
 
 def make_batch(n, protocol=DEO2018, seed=0):

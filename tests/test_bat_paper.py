@@ -31,19 +31,10 @@ from benchmark.scoring import polar_mixture_nll, score_arrays
 from benchmark.testing import synthetic_batch
 from benchmark.training import NetOutput, TensorBatch
 from tests.fixture_tools import loss_targets
+from tests.test_bat_model import TINY
 
-TINY = {"position_embedding": 8, "behaviour_embedding": 4, "behaviour_hidden": 6, "interaction_hidden": 10,
-        "position_hidden": 12, "priority_hidden": 14, "fusion_size": 16, "decoder_hidden": 16}
 DEO2018 = Protocol()
-pytestmark = pytest.mark.filterwarnings("ignore:BAT graph=scene")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = [pytest.mark.filterwarnings("ignore:BAT graph=scene"), pytest.mark.usefixtures("one_thread")]
 
 
 def make_model(cls=BAT, protocol=DEO2018, **options):

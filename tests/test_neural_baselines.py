@@ -25,6 +25,8 @@ from benchmark.protocol import Protocol
 from benchmark.testing import synthetic_batch, synthetic_split
 from benchmark.training import TensorBatch
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 PROTOCOL = Protocol()
 MODELS = (SLSTM, CSLSTM, CSLSTMManeuver)
 SMALL = {"hidden_scale": 0.25, "epochs": 2, "pretrain_epochs": 1, "batch_size": 32}
@@ -34,14 +36,6 @@ TEST_BATCH = synthetic_batch(12, PROTOCOL, seed=3)
 
 def make(cls, protocol=PROTOCOL, seed=0, **options):
     return cls(FitContext(protocol, seed=seed, progress=False, options={**SMALL, **options}))
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def traffic(n: int, seed: int) -> ArraySampleSet:

@@ -4,7 +4,6 @@ before fit, registered name, gradients of torch models)."""
 
 import numpy as np
 import pytest
-import torch
 
 from benchmark import registry
 from benchmark.contracts import FitContext
@@ -12,16 +11,9 @@ from benchmark.errors import UnknownName
 from benchmark.protocol import Protocol
 from benchmark.testing import check_predictor, synthetic_split
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 MODELS = registry.names("model")
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: the suite runs on a 2-core machine, where contention only slows it down."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def make(name, tmp_path, seed=0):

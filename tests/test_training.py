@@ -296,14 +296,6 @@ def run_in_subprocess(workdir: str) -> None:
     tiny(workdir=Path(workdir), **RESUME_OPTIONS).fit(TRAIN, VAL)
 
 
-@pytest.fixture
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_resume_after_sigkill_ends_equal_to_an_uninterrupted_run(tmp_path, one_thread):
     checkpoint = tmp_path / "tiny-train-checkpoint.pt"
     code = f"import sys; sys.path.insert(0, {str(HERE)!r}); import test_training as t; " \
