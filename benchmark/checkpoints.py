@@ -19,6 +19,8 @@ import torch
 from benchmark.errors import BenchError
 from benchmark.files import atomic_write
 
+CHECKPOINT_SUFFIX = "-train-checkpoint.pt"      # <model name><suffix> in the fit's workdir
+
 
 def cpu_copy(state_dict: dict) -> dict:
     """A state dict's tensors copied to the CPU (detached)."""
@@ -35,7 +37,7 @@ class TrainingCheckpoint:
     @classmethod
     def for_fit(cls, model, hp: dict, n_train: int, n_val: int) -> TrainingCheckpoint:
         context = model.context
-        path = None if context.workdir is None else Path(context.workdir) / f"{model.name}-train-checkpoint.pt"
+        path = None if context.workdir is None else Path(context.workdir) / f"{model.name}{CHECKPOINT_SUFFIX}"
         config = {"model": model.name, "hp": hp, "options": context.options,
                   "seed": context.seed, "fraction": context.train_fraction,
                   "n_train": n_train, "n_val": n_val, "protocol": repr(context.protocol)}
@@ -81,3 +83,22 @@ class TrainingCheckpoint:
         if blob["cuda_rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(blob["cuda_rng"])
         return blob
+
+
+
+def saved_progress(workdir: Path) -> dict | None:
+    """What a fit's checkpoint in `workdir` says of how far it got, without a network to load it
+    into: {"step", "phase", "seconds"} (converge profile: optimisation steps, wall seconds of
+    training over every resumption) or {"epochs_done"}; None without a checkpoint, {"unreadable":
+    reason} for a file that cannot be read (the run itself then reports it)."""
+    found = sorted(Path(workdir).glob(f"*{CHECKPOINT_SUFFIX}")) if Path(workdir).is_dir() else []
+    if not found:
+        return None
+    try:
+        blob = torch.load(found[0], map_location="cpu", weights_only=True)
+    except Exception as exc:         # a truncated or foreign file: torch raises many kinds
+        return {"unreadable": f"{found[0]}: {type(exc).__name__}"}
+    state = blob.get("converge_state") if isinstance(blob, dict) else None
+    if state:
+        return {"step": int(state["step"]), "phase": state["phase"], "seconds": float(state["seconds"])}
+    return {"epochs_done": int(blob.get("epochs_done", 0))} if isinstance(blob, dict) else None

@@ -316,12 +316,17 @@ def training_key(cfg: RunConfig, name: str, prep: Prepared) -> str:
                       cfg.train_fraction, code_identity(registry.model(name), prep.train_adapter))
 
 
+def checkpoint_dir(name: str, key: str) -> Path:
+    """The directory of model `name`'s training checkpoints for training key `key`."""
+    return cache_root() / "checkpoints" / f"{name}-{key}"
+
+
 def fitted_model(cfg: RunConfig, name: str, prep: Prepared):
     """(predictor fitted on the training splits, training splits, test-side splits, the training set
     used, fit seconds); a finished training of the same configuration is resumed, not redone."""
     cls = registry.model(name)
     protocol, options = prep.protocol, prep.model_options[name]
-    workdir = cache_root() / "checkpoints" / f"{name}-{training_key(cfg, name, prep)}"
+    workdir = checkpoint_dir(name, training_key(cfg, name, prep))
     if cfg.force and workdir.exists():          # --force redoes the training too, not only the scoring
         shutil.rmtree(workdir)
     workdir.mkdir(parents=True, exist_ok=True)

@@ -77,6 +77,8 @@ class Plan:
     done: bool | None                 # None: unknown (a result file exists, its data is not checked)
     estimate_s: float | None = None
     estimate_from: str = ""
+    resume: dict | None = None        # what the cell's training checkpoint says (saved_progress)
+    step_cap: int | None = None       # the converge profile's max_steps for this cell
 
 
 @dataclass
@@ -225,7 +227,8 @@ def read_sweep_file(path) -> tuple[list[Cell], dict]:
 # -- planning ---------------------------------------------------------------------------------
 
 def _resolved(cell: Cell):
-    """(adapter, protocol, data options, model options) of `cell`; BenchError for a bad setting."""
+    """(adapter, protocol, data options, model options, trainer settings ({} for a model without
+    a trainer)) of `cell`; BenchError for a bad setting."""
     from benchmark import registry
     from benchmark.protocol import with_overrides
     from benchmark.runner import sort_overrides
@@ -240,48 +243,54 @@ def _resolved(cell: Cell):
     base = registry.protocol(cell.protocol)
     proto_sets, data_options, model_options = sort_overrides(dict(cell.sets), [cell.model], adapter, base)
     protocol = with_overrides(base, proto_sets)
-    check_model_settings(model_cls, protocol, cell, model_options[cell.model])
-    return adapter, protocol, data_options, model_options[cell.model]
+    settings = check_model_settings(model_cls, protocol, cell, model_options[cell.model])
+    return adapter, protocol, data_options, model_options[cell.model], settings
 
 
-def check_model_settings(model_cls, protocol, cell: Cell, options: dict):
-    """Construct the model (no data, no training) so that a bad option or profile fails now."""
+def check_model_settings(model_cls, protocol, cell: Cell, options: dict) -> dict:
+    """Construct the model (no data, no training) so that a bad option or profile fails now;
+    returns its trainer settings ({} if it has none)."""
     from benchmark.contracts import FitContext
 
     ctx = FitContext(protocol=protocol, profile=cell.profile, device=cell.device, seed=cell.seed,
                      progress=False, options=options)
     model = model_cls(ctx)
-    if callable(getattr(model, "settings", None)):
-        model.settings()
+    return model.settings() if callable(getattr(model, "settings", None)) else {}
 
 
 def plan(sweep: Sweep, dry_run: bool = False) -> list[Plan]:
     """Every cell's key, result path and state; BenchError (before any work) for a bad cell.
 
     Data fingerprints of datasets read from a --data-dir are computed (they hash the files);
-    a generated dataset (sim-us101) is only fingerprinted when not a dry run, since that may
-    simulate it.
+    a generated dataset (sim-us101) is fingerprinted in a dry run only if it is already made
+    (`data_ready`), since fingerprinting it may simulate it. How far each unfinished cell's
+    training checkpoint got is read too (`Plan.resume`, for the estimates).
     """
-    from benchmark.runner import finished, planned
+    from benchmark.checkpoints import saved_progress
+    from benchmark.runner import checkpoint_dir, finished, planned
 
     fingerprints, plans = {}, []
     for cell in sweep.cells:
         try:
-            adapter, protocol, data_options, options = _resolved(cell)
+            adapter, protocol, data_options, options, settings = _resolved(cell)
         except BenchError as exc:
             raise BenchError(f"cell {cell.label()}: {exc}") from None
         cfg = cell.run_config(sweep.out, sweep.n_boot)
         fp_key = (cell.dataset, cell.data_dir, tuple(sorted(data_options.items())))
         if fp_key not in fingerprints:
-            cheap = adapter.needs_data_dir
-            fingerprints[fp_key] = adapter.fingerprint(cell.data_dir, data_options) if cheap or not dry_run else None
+            ready = adapter.needs_data_dir or not dry_run or adapter.data_ready(cell.data_dir, data_options)
+            fingerprints[fp_key] = adapter.fingerprint(cell.data_dir, data_options) if ready else None
         fingerprint = fingerprints[fp_key]
         if fingerprint is None:
             key, path = planned(cfg, cell.model, protocol, adapter, "", options)
             plans.append(Plan(cell, None, path, None if path.exists() else False))
             continue
         key, path = planned(cfg, cell.model, protocol, adapter, fingerprint, options)
-        plans.append(Plan(cell, key, path, finished(path, key) is not None))
+        p = Plan(cell, key, path, finished(path, key) is not None)
+        if not p.done:
+            p.resume = saved_progress(checkpoint_dir(cell.model, key))
+            p.step_cap = settings.get("max_steps") if cell.profile == "converge" else None
+        plans.append(p)
     paths = [p.path for p in plans]
     if len(set(paths)) != len(paths):
         dup = next(p for p in paths if paths.count(p) > 1)
@@ -289,24 +298,44 @@ def plan(sweep: Sweep, dry_run: bool = False) -> list[Plan]:
     return plans
 
 
-def add_estimates(plans: list[Plan], previous: list[dict]):
-    """Each plan's cost: the median train + eval time of previous results of the same model,
-    dataset and profile. Without one, `estimate_from` names what another profile took (not
-    counted as an estimate: profiles differ by orders of magnitude)."""
-    def seconds(rs):
-        secs = sorted(float(r.get("train_seconds", 0)) + float(r.get("eval_seconds", 0)) for r in rs)
-        return secs[len(secs) // 2]
+def result_seconds(result: dict) -> tuple[float, float]:
+    """(training, scoring) wall seconds of a stored result; a training resumed from a checkpoint
+    counts over every resumption (its `training.wall_seconds`), not only the last one."""
+    train = float(result.get("train_seconds", 0))
+    train = max(train, float((result.get("training") or {}).get("wall_seconds", 0)))
+    return train, float(result.get("eval_seconds", 0))
 
+
+def median(values: list) -> float:
+    ordered = sorted(values)
+    return ordered[len(ordered) // 2]
+
+
+def add_estimates(plans: list[Plan], previous: list[dict]):
+    """Each plan's cost: the median training + scoring time of previous results of the same model,
+    dataset and profile; for a training to resume from a converge checkpoint, its steps left to
+    the cap at its own rate so far (an upper bound: it may converge sooner) plus that median
+    scoring time. Without either, `estimate_from` names what another profile took (not counted as
+    an estimate: profiles differ by orders of magnitude)."""
     for p in plans:
         same = [r for r in previous if r.get("model") == p.cell.model and r.get("dataset") == p.cell.dataset]
-        exact = [r for r in same if r.get("profile") == p.cell.profile]
+        exact = [result_seconds(r) for r in same if r.get("profile") == p.cell.profile]
         if exact:
-            p.estimate_s = seconds(exact)
+            p.estimate_s = median([t + e for t, e in exact])
             p.estimate_from = f"{len(exact)} previous run{'s' if len(exact) > 1 else ''}"
         elif same:
             others = sorted({r.get("profile") for r in same})
-            took = [f"{o} took {fmt_seconds(seconds([r for r in same if r.get('profile') == o]))}" for o in others]
+            took = [f"{o} took {fmt_seconds(median([sum(result_seconds(r)) for r in same if r.get('profile') == o]))}"
+                    for o in others]
             p.estimate_from = ", ".join(took)
+        resume = p.resume or {}
+        if p.step_cap and resume.get("step") and resume.get("seconds"):
+            per_step = resume["seconds"] / resume["step"]
+            left = max(0, p.step_cap - resume["step"]) * per_step
+            scoring = median([e for _, e in exact]) if exact else None
+            p.estimate_s = left + (scoring or 0.0)
+            p.estimate_from = (f"{fmt_seconds(left)} of training at most, at its {per_step:.2f} s/step so far, "
+                               + ("+ scoring as before" if scoring is not None else "scoring not counted"))
 
 
 def previous_results(*dirs) -> list[dict]:
@@ -334,12 +363,26 @@ def fmt_seconds(s) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m"
 
 
+def resume_state(p: Plan) -> str:
+    """What a dry run says of an unfinished cell's checkpoint ("" without one)."""
+    r = p.resume
+    if not r:
+        return ""
+    if "unreadable" in r:
+        return f", checkpoint unreadable ({r['unreadable']})"
+    if "step" in r:
+        cap = f" of at most {p.step_cap:,}" if p.step_cap else ""
+        return f", resumes at step {r['step']:,}{cap} ({r['phase']} phase, {fmt_seconds(r['seconds'])} trained)"
+    return f", resumes after epoch {r['epochs_done']}"
+
+
 def describe(plans: list[Plan], workers: int) -> str:
     """The dry-run listing: one line per cell, then the totals."""
     lines = []
     for i, p in enumerate(plans, 1):
-        state = {True: "done", False: "to run", None: "result exists (data not fingerprinted in a dry run)"}[p.done]
-        if p.done:
+        state = {True: "done", False: "to run", None: "result exists (data not made yet, so not checked)"}[p.done]
+        state += resume_state(p)
+        if p.done is not False:
             est = ""
         elif p.estimate_s is not None:
             est = f"  est. {fmt_seconds(p.estimate_s)} ({p.estimate_from})"
@@ -347,10 +390,14 @@ def describe(plans: list[Plan], workers: int) -> str:
             est = (f"  est. unknown (no {p.cell.profile} run of this model on this dataset yet"
                    + (f"; {p.estimate_from})" if p.estimate_from else ")"))
         lines.append(f"{i:>3}. {p.cell.label()} [{p.cell.protocol}, {p.cell.profile}] -> {p.path.name}: {state}{est}")
-    todo = [p for p in plans if not p.done]
+    todo = [p for p in plans if p.done is False]
+    unchecked = sum(1 for p in plans if p.done is None)
+    resuming = sum(1 for p in todo if p.resume and "unreadable" not in p.resume)
     known = [p.estimate_s for p in todo if p.estimate_s is not None]
     total = sum(known)
-    head = f"{len(plans)} cells: {sum(1 for p in plans if p.done)} done, {len(todo)} to run"
+    head = (f"{len(plans)} cells: {sum(1 for p in plans if p.done)} done, "
+            + (f"{unchecked} with a result not checked, " if unchecked else "")
+            + f"{len(todo)} to run" + (f" ({resuming} from a checkpoint)" if resuming else ""))
     if todo and not known:
         lines.append(f"{head}; no estimate (no previous run of their model, dataset and profile in the --out)")
     elif todo:
@@ -456,7 +503,7 @@ def prepare_indexes(plans: list[Plan], out, n_boot: int, progress: bool = True):
     for p in plans:
         if p.done:
             continue
-        adapter, protocol, data_options, _ = _resolved(p.cell)
+        adapter, protocol, data_options, _, _ = _resolved(p.cell)
         shaping = {k: v for k, v in protocol.to_dict().items() if k not in SCORING_ONLY}
         ident = (p.cell.dataset, p.cell.data_dir, json.dumps([sorted(data_options.items()), shaping], sort_keys=True))
         if ident in seen:

@@ -83,6 +83,11 @@ class DatasetAdapter(ABC):
         `option_names` (checked by the runner)."""
         return None
 
+    def data_ready(self, data_dir, options: dict) -> bool:
+        """True when `files` would only read files that exist, not make them first (a simulator
+        overrides it); `bench sweep --dry-run` fingerprints only data that is ready."""
+        return True
+
     def fingerprint(self, data_dir: Path, options: dict) -> str:
         """Hash of the adapter version, options and the raw files' names, sizes and contents."""
         h = hashlib.sha256(f"{self.name}:{self.version}:{sorted(options.items())}".encode())

@@ -740,16 +740,26 @@ class SimUs101Adapter(DatasetAdapter):
         periods(minutes)  # validates
         return minutes, seed, noise
 
+    def _directory(self, data_dir, options) -> Path:
+        """Where the simulation of these options lives (made or not)."""
+        if data_dir is not None:
+            return Path(data_dir)
+        from benchmark.cache import cache_root
+
+        minutes, seed, _ = self.parse_options(options)
+        version = sumo_version(sumo_binaries()["sumo"])
+        return cache_root() / self.name / f"seed{seed}-min{minutes:g}-sumo{version}-model{model_hash()}"
+
+    def data_ready(self, data_dir, options) -> bool:
+        try:
+            return (self._directory(data_dir, options) / "meta.json").is_file()
+        except BenchError:          # no SUMO here: nothing cached under its version can be found
+            return False
+
     def _ensure_simulated(self, data_dir, options, progress: bool) -> Path:
         minutes, seed, _ = self.parse_options(options)
         version = sumo_version(sumo_binaries()["sumo"])
-        if data_dir is None:
-            from benchmark.cache import cache_root
-
-            name = f"seed{seed}-min{minutes:g}-sumo{version}-model{model_hash()}"
-            directory = cache_root() / self.name / name
-        else:
-            directory = Path(data_dir)
+        directory = self._directory(data_dir, options)
         meta_path = directory / "meta.json"
         if meta_path.is_file() and data_dir is None and _read_meta(meta_path, strict=False) is None:
             # a simulation cached by the suite itself: simulate it again

@@ -1,0 +1,84 @@
+"""What `bench sweep --dry-run` says of a grid that spans several sittings: how far each unfinished
+cell's training checkpoint got, cost estimates from resumed trainings, and data that is not made."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from benchmark import registry
+from benchmark.checkpoints import CHECKPOINT_SUFFIX, saved_progress
+from benchmark.sweep import Cell, Plan, add_estimates, describe, result_seconds
+
+
+def converge_checkpoint(workdir: Path, step: int, seconds: float, phase: str = "nll") -> Path:
+    """A checkpoint file as a converge fit writes it (only the fields the dry run reads matter)."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    path = workdir / f"bat{CHECKPOINT_SUFFIX}"
+    torch.save({"fingerprint": "x", "epochs_done": 0, "converge_state": {"phase": phase, "step": step,
+                                                                         "seconds": seconds}}, path)
+    return path
+
+
+def test_saved_progress_reads_converge_and_epoch_checkpoints(tmp_path):
+    assert saved_progress(tmp_path / "missing") is None
+    assert saved_progress(tmp_path) is None
+    converge_checkpoint(tmp_path / "a", 4500, 6140.6)
+    assert saved_progress(tmp_path / "a") == {"step": 4500, "phase": "nll", "seconds": 6140.6}
+    (tmp_path / "b").mkdir()
+    torch.save({"epochs_done": 3, "converge_state": None}, tmp_path / "b" / f"cslstm{CHECKPOINT_SUFFIX}")
+    assert saved_progress(tmp_path / "b") == {"epochs_done": 3}
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / f"bat{CHECKPOINT_SUFFIX}").write_bytes(b"not a torch file")
+    assert "unreadable" in saved_progress(tmp_path / "c")
+
+
+def test_result_seconds_counts_every_resumption():
+    # stopped once and resumed: train_seconds is the last sitting only, wall_seconds all of them
+    resumed = {"train_seconds": 1757.1, "eval_seconds": 225.2, "training": {"wall_seconds": 3480.6}}
+    assert result_seconds(resumed) == (3480.6, 225.2)
+    assert result_seconds({"train_seconds": 13.0, "eval_seconds": 9.0}) == (13.0, 9.0)
+
+
+def plan(model: str, seed: int, resume=None, cap=None) -> Plan:
+    cell = Cell(model, "sim-us101", seed=seed, profile="converge")
+    return Plan(cell, "key", Path(f"{model}{seed}.json"), False, resume=resume, step_cap=cap)
+
+
+def previous(model: str, train: float, scoring: float) -> dict:
+    return {"model": model, "dataset": "sim-us101", "profile": "converge", "train_seconds": train,
+            "eval_seconds": scoring}
+
+
+def test_estimates_from_checkpoints_and_previous_runs():
+    runs = [previous("cslstm", 3700.0, 230.0), previous("cslstm", 3480.0, 225.0), previous("cslstm", 3760.0, 234.0)]
+    fresh = plan("cslstm", 3)
+    halfway = plan("cslstm", 4, resume={"step": 5000, "phase": "nll", "seconds": 1000.0}, cap=20000)
+    first_bat = plan("bat", 0, resume={"step": 4500, "phase": "nll", "seconds": 6120.0}, cap=20000)
+    no_checkpoint_bat = plan("bat", 1)
+    add_estimates([fresh, halfway, first_bat, no_checkpoint_bat], runs)
+    assert fresh.estimate_s == 3700.0 + 230.0                      # the median run
+    assert halfway.estimate_s == pytest.approx(15000 * 0.2 + 230.0)  # steps left at 0.2 s/step + median scoring
+    assert first_bat.estimate_s == pytest.approx(15500 * 1.36)     # no scoring time known for bat
+    assert "scoring not counted" in first_bat.estimate_from
+    assert no_checkpoint_bat.estimate_s is None
+
+    listing = describe([fresh, halfway, first_bat, no_checkpoint_bat], workers=2)
+    assert "resumes at step 4,500 of at most 20,000 (nll phase, 1h42m trained)" in listing
+    assert "4 cells: 0 done, 4 to run (2 from a checkpoint); estimated" in listing
+    assert "for the 3 with an estimate" in listing
+
+
+def test_unchecked_results_are_counted_apart():
+    unchecked = Plan(Cell("cv", "sim-us101", profile="converge"), None, Path("cv.json"), None)
+    listing = describe([unchecked, plan("cslstm", 0)], workers=1)
+    assert "result exists (data not made yet, so not checked)" in listing
+    assert "2 cells: 0 done, 1 with a result not checked, 1 to run" in listing
+
+
+def test_simulated_data_is_ready_only_once_made(tmp_path):
+    sim = registry.dataset("sim-us101")
+    assert not sim.data_ready(tmp_path, {})
+    (tmp_path / "meta.json").write_text("{}")
+    assert sim.data_ready(tmp_path, {})
+    assert registry.dataset("ngsim").data_ready(tmp_path, {})      # files on disk are what they are
