@@ -111,6 +111,15 @@ def test_committed_converge_sweep_file_reads():
     assert settings["out"] == "leaderboards/runs"
 
 
+def test_committed_ablation_sweep_file_leaves_the_full_bat_to_the_headline():
+    cells, settings = read_sweep_file(ROOT / "leaderboards" / "sweeps" / "converge-ablations.toml")
+    got = sorted((c.model, c.sets) for c in cells)
+    assert got == sorted([(m, ()) for m in ("bat-cartesian", "bat-nobehavior", "bat-nointeraction", "bat-nopriority")]
+                         + [("bat", (("bat.radius_ft", r),)) for r in ("0", "50")])
+    assert {(c.dataset, c.protocol, c.profile, c.seed) for c in cells} == {("sim-us101", "deo2018", "converge", 0)}
+    assert settings["out"] == "leaderboards/runs"
+
+
 def test_local_two_workers_equal_serial_runs_and_rerun_skips(serial, tmp_path, capsys):
     out = tmp_path / "sweep"
     assert main(["sweep"] + grid_args(serial / "ngsim", out) + ["--workers", "2"]) == 0
