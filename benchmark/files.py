@@ -13,9 +13,12 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+from benchmark.errors import BenchError
 
 
 def _umask() -> int:
@@ -109,3 +112,43 @@ def atomic_dir(path) -> Iterator[Path]:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+class InUse(BenchError):
+    """Another running process holds the lock of the work asked for (exit code 1: not bad input)."""
+
+    exit_code = 1
+
+
+@contextmanager
+def exclusive(lock_path, what: str) -> Iterator[None]:
+    """Hold an exclusive lock on `lock_path` (created) for the block, or raise InUse naming the
+    process that holds it, so that two runs never train or score the same configuration at once.
+
+    The lock is the operating system's (fcntl.flock): it goes with its holder's process, so a killed
+    run leaves none behind and the file's presence means nothing. The file records the holder's
+    pid and start time for the message. On a platform without fcntl the block runs unlocked.
+    """
+    try:
+        import fcntl
+    except ImportError:                              # not POSIX: nothing to lock with
+        yield
+        return
+    path = Path(lock_path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "pid unknown"
+            raise InUse(f"{what} is being run by another bench process ({holder}; lock {path}): "
+                        "wait for it or stop it, then rerun") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}, since {time.strftime('%Y-%m-%d %H:%M:%S %Z')}\n")
+        fh.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)

@@ -21,6 +21,7 @@ from benchmark import registry
 from benchmark.cache import cache_root, load_or_build, load_or_build_row_features
 from benchmark.contracts import FitContext, random_fraction
 from benchmark.errors import BadInput, BenchError
+from benchmark.files import exclusive
 from benchmark.predictions import PredictionWriter, preds_dir
 from benchmark.protocol import canonical_field, with_overrides
 from benchmark.results import (
@@ -343,6 +344,15 @@ def fitted_model(cfg: RunConfig, name: str, prep: Prepared):
 
 
 def run_model(cfg, name, prep: Prepared, key, path) -> dict:
+    """Fit (or resume) and score model `name`, write its result at `path`; InUse if another process
+    is running the same training now (a second sweep over the same grid, say)."""
+    workdir = checkpoint_dir(name, training_key(cfg, name, prep))
+    lock = workdir.parent / f"{workdir.name}.lock"
+    with exclusive(lock, f"{name} on {cfg.dataset}, seed {cfg.seed} ({cfg.profile})"):
+        return _run_model(cfg, name, prep, key, path)
+
+
+def _run_model(cfg, name, prep: Prepared, key, path) -> dict:
     cls = registry.model(name)
     protocol, options = prep.protocol, prep.model_options[name]
     predictor, train_splits, splits, train, train_seconds = fitted_model(cfg, name, prep)
