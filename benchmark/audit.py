@@ -144,7 +144,7 @@ def best_vs_rest(results: list[dict], runs_dir: Path, n_boot: int = 1000, seed: 
 def rescore_file(path: Path, n_boot: int = 200) -> dict:
     """Recompute the `splits` section of a stored result from its stored predictions (same
     protocol, current scoring code) and rewrite the file atomically; training is not redone."""
-    from benchmark.results import git_commit, read_result, vehicle_sums, write_json
+    from benchmark.results import git_commit, read_result, subset_vehicle_sums, vehicle_sums, write_json
     from benchmark.scoring import summarise
 
     path = Path(path)
@@ -153,6 +153,7 @@ def rescore_file(path: Path, n_boot: int = 200) -> dict:
     scores = rescore(stored(result, path.parent), protocol)
     result["splits"] = summarise(scores, protocol, n_boot=n_boot, seed=result["seed"])
     result["per_vehicle"] = vehicle_sums(scores, protocol)
+    result["per_vehicle_subsets"] = subset_vehicle_sums(scores, protocol)
     result["rescored"] = {"git_commit": git_commit(), "n_boot": n_boot}
     write_json(path, result)
     return result

@@ -176,10 +176,13 @@ def cmd_audit(args):
 def cmd_rescore(args):
     from benchmark.audit import rescore_file
 
-    runs = Path(args.runs)
-    paths = sorted(runs.glob("*.json")) if runs.is_dir() else []
-    if not paths:
-        raise no_results(runs)
+    paths = []
+    for given in args.runs:
+        runs = Path(given)
+        found = [runs] if runs.is_file() else sorted(runs.glob("*.json")) if runs.is_dir() else []
+        if not found:
+            raise no_results(runs)
+        paths += found
     for path in paths:
         rescore_file(path, n_boot=args.bootstrap)
         print(f"rescored {path}")
@@ -385,7 +388,8 @@ def build_parser() -> argparse.ArgumentParser:
     au.set_defaults(func=cmd_audit)
 
     rs = sub.add_parser("rescore", help="recompute stored results' scores from their stored predictions")
-    rs.add_argument("--runs", default="runs")
+    rs.add_argument("--runs", nargs="+", default=["runs"], metavar="PATH",
+                    help="result files, or directories of them (default: runs)")
     rs.add_argument("--bootstrap", type=int, default=200)
     rs.set_defaults(func=cmd_rescore)
 

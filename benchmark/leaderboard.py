@@ -318,25 +318,36 @@ def seeds_text(seeds: list) -> str:
     return f"{len(seeds)} ({', '.join(map(str, seeds))})"
 
 
-def vehicle_table(results: list[dict]):
+def has_vehicle_sums(result: dict, subset: str | None = None) -> bool:
+    """True when `result` stores per-vehicle sums overall (subset None) or of maneuver `subset`."""
+    return "per_vehicle" in result if subset is None else subset in (result.get("per_vehicle_subsets") or {})
+
+
+def _vehicle_sums_of(result: dict, subset: str | None) -> dict:
+    return result["per_vehicle"] if subset is None else result["per_vehicle_subsets"][subset]
+
+
+def vehicle_table(results: list[dict], subset: str | None = None):
     """(vehicles (V,), sq (S, V, C), count (S, V, C), horizon column indices, rule) of the results
-    of one or more cells on one test set, every result's per-vehicle sums on the union of vehicles."""
+    of one or more cells on one test set, every result's per-vehicle sums on the union of vehicles;
+    of the whole test set, or of maneuver `subset` (its vehicles only)."""
     import numpy as np
 
     for r in results:
-        if "per_vehicle" not in r:
-            raise BenchError(f"{label(r)} seed {r['seed']} ({r['dataset']}): the result stores no per-vehicle error "
-                             "sums, which intervals over seeds and paired comparisons need; rerun it with the "
-                             "current `bench run` (or `bench rescore` where its predictions are stored)")
+        if not has_vehicle_sums(r, subset):
+            what = "per-vehicle error sums" + ("" if subset is None else f" of the {subset} subset")
+            raise BenchError(f"{label(r)} seed {r['seed']} ({r['dataset']}): the result stores no {what}, which "
+                             "intervals over seeds and paired comparisons need; rerun it with the current "
+                             "`bench run` (or `bench rescore` where its predictions are stored)")
     from benchmark.results import read_vehicle_sums
 
-    steps = results[0]["per_vehicle"]["steps"]
-    if any(r["per_vehicle"]["steps"] != steps for r in results):
+    steps = _vehicle_sums_of(results[0], subset)["steps"]
+    if any(_vehicle_sums_of(r, subset)["steps"] != steps for r in results):
         raise BenchError("results of one table store per-vehicle sums over different steps")
     parsed = []
     for r in results:
         try:
-            parsed.append(read_vehicle_sums(r["per_vehicle"]))
+            parsed.append(read_vehicle_sums(_vehicle_sums_of(r, subset)))
         except (KeyError, TypeError, ValueError) as exc:
             raise BenchError(f"{label(r)} seed {r['seed']}: unreadable per-vehicle sums ({exc})") from None
     vehicles = np.unique(np.concatenate([p[0] for p in parsed]))
@@ -385,16 +396,16 @@ def seed_bootstrap(results: list[dict], n_boot: int = 1000, seed: int = BOOT_SEE
 
 
 def paired_bootstrap(results_a: list[dict], results_b: list[dict], n_boot: int = 1000, seed: int = BOOT_SEED,
-                     level: float = LEVEL):
+                     level: float = LEVEL, subset: str | None = None):
     """Mean-over-seeds RMSE of configuration A minus that of B per horizon on the same test
-    vehicles, with a paired percentile interval: per draw, A's seeds and B's seeds are resampled
-    (independently: they are separate trainings), then the test vehicles once for both.
-    Returns (diff, low, high), each (H,)."""
+    vehicles (of maneuver `subset` if given), with a paired percentile interval: per draw, A's
+    seeds and B's seeds are resampled (independently: they are separate trainings), then the test
+    vehicles once for both. Returns (diff, low, high), each (H,)."""
     import numpy as np
 
     from benchmark import metrics
 
-    _, sq, count, columns, rule = vehicle_table(results_a + results_b)
+    _, sq, count, columns, rule = vehicle_table(results_a + results_b, subset)
     n_a, n_b, n_veh = len(results_a), len(results_b), sq.shape[1]
     ones = np.ones(n_veh)
     full = _rmse(ones @ sq, ones @ count, columns, rule)            # (S_a + S_b, H)
@@ -518,35 +529,60 @@ def render_seeded_group(results: list[dict], fmt: str, n_boot: int = 1000) -> st
     return "\n".join(parts)
 
 
-def render_paired(results: list[dict], fmt: str, reference: str, n_boot: int = 1000) -> str:
-    """RMSE of every configuration minus the reference's, per horizon, with a paired interval over
-    the same seeds and test vehicles; '*' marks a horizon where the interval excludes 0."""
-    tablefmt = {"md": "github", "tex": "latex_booktabs"}[fmt]
-    cells = seed_cells(results)
-    ref = cells[reference]
-    rows = []
-    for lab, cell in cells.items():
-        if lab == reference:
+def _paired_texts(cell: list[dict], ref: list[dict], n_boot: int, subset: str | None = None) -> list[str]:
+    """'+0.36 [+0.17, +0.52] *' per horizon: the paired difference of `cell` to `ref`, '*' if separable."""
+    diff, low, high = (_none(v) for v in paired_bootstrap(cell, ref, n_boot, subset=subset))
+    texts = []
+    for d, lo, hi in zip(diff, low, high):
+        if d is None or lo is None or hi is None:
+            texts.append("–")
             continue
-        diff, low, high = (_none(v) for v in paired_bootstrap(cell, ref, n_boot))
-        texts = []
-        for d, lo, hi in zip(diff, low, high):
-            if d is None or lo is None or hi is None:
-                texts.append("–")
-                continue
-            mark = " *" if lo > 0 or hi < 0 else ""
-            texts.append(f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]{mark}")
-        rows.append([lab, seeds_text([r["seed"] for r in cell])] + texts)
-    rows.append([f"{reference} (reference)", seeds_text([r["seed"] for r in ref])]
-                + ["–"] * len(horizon_headers(results)))
-    title = f"RMSE difference to {reference} per horizon (overall)"
-    cap = seeded_caption(results, f"RMSE of each model minus that of {reference}", (
-        f"metres, negative = better than {reference}; mean over each model's seeds [95% interval: paired "
-        f"percentile bootstrap, {n_boot} draws resampling each model's seeds and then the test vehicles, "
-        "the same vehicles for both models]; * = separable (the interval excludes 0)"), n_boot)
-    table = tabulate(rows, headers=["model", "seeds"] + horizon_headers(results), tablefmt=tablefmt,
+        mark = " *" if lo > 0 or hi < 0 else ""
+        texts.append(f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]{mark}")
+    return texts
+
+
+def _paired_block(title: str, cap: str, headers: list, rows: list, fmt: str) -> str:
+    table = tabulate(rows, headers=headers, tablefmt={"md": "github", "tex": "latex_booktabs"}[fmt],
                      disable_numparse=True)
     if fmt == "tex":
         return (f"% {title}\n\\begin{{table}}[t]\n\\centering\n\\caption{{{_tex_escape(cap)}}}\n{table}\n"
                 "\\end{table}\n")
     return f"### {title}\n\n{cap}\n\n{table}\n"
+
+
+def render_paired(results: list[dict], fmt: str, reference: str, n_boot: int = 1000) -> str:
+    """RMSE of every configuration minus the reference's, per horizon, with a paired interval over
+    the same seeds and test vehicles; '*' marks a horizon where the interval excludes 0. Overall,
+    then on each maneuver subset when every result stores per-subset vehicle sums (else a note
+    names the results that lack them)."""
+    cells = seed_cells(results)
+    ref = cells[reference]
+    others = [(lab, cell) for lab, cell in cells.items() if lab != reference]
+    heads = horizon_headers(results)
+    def method(vehicles: str) -> str:
+        return (f"metres, negative = better than {reference}; mean over each model's seeds [95% interval: paired "
+                f"percentile bootstrap, {n_boot} draws resampling each model's seeds and then {vehicles}, the "
+                "same vehicles for both models]; * = separable (the interval excludes 0)")
+
+    rows = [[lab, seeds_text([r["seed"] for r in cell])] + _paired_texts(cell, ref, n_boot) for lab, cell in others]
+    rows.append([f"{reference} (reference)", seeds_text([r["seed"] for r in ref])] + ["–"] * len(heads))
+    cap = seeded_caption(results, f"RMSE of each model minus that of {reference}", method("the test vehicles"), n_boot)
+    parts = [_paired_block(f"RMSE difference to {reference} per horizon (overall)", cap, ["model", "seeds"] + heads,
+                           rows, fmt)]
+    lacking = [f"{label(r)} seed {r['seed']}" for r in results
+               if not all(has_vehicle_sums(r, subset) for subset in SUBSETS)]
+    if lacking:
+        note = (f"Differences to {reference} on the maneuver subsets: not shown, since these results store no "
+                f"per-subset vehicle sums (written before they were stored): {', '.join(lacking)}; "
+                "`bench rescore --runs RESULT.json ...` adds them from the stored predictions.")
+        parts.append(f"% {note}\n" if fmt == "tex" else f"{note}\n")
+        return "\n".join(parts)
+    rows = [[subset, lab, seeds_text([r["seed"] for r in cell])] + _paired_texts(cell, ref, n_boot, subset)
+            for subset in SUBSETS for lab, cell in others]
+    counts = "; ".join(f"{s}: N = {', '.join(map(str, results[0]['splits'][s]['n']))}" for s in SUBSETS)
+    cap = seeded_caption(results, f"RMSE by maneuver subset of each model minus that of {reference}",
+                         method("the subset's test vehicles"), n_boot) + f" Subset sizes per horizon — {counts}."
+    parts.append(_paired_block(f"RMSE difference to {reference} per horizon on the maneuver subsets", cap,
+                               ["subset", "model", "seeds"] + heads, rows, fmt))
+    return "\n".join(parts)

@@ -76,6 +76,22 @@ def vehicle_sums(scores, protocol) -> dict:
     return {"steps": steps, "rows": rows}
 
 
+def subset_vehicle_sums(scores, protocol) -> dict:
+    """`vehicle_sums` of each maneuver subset ({"keep": {...}, "merge": ..., "left": ..., "right": ...}),
+    for paired comparisons per subset; a vehicle appears in the subsets it has samples in."""
+    from dataclasses import fields
+
+    from benchmark.protocol import SUBSETS
+    from benchmark.scoring import SampleScores
+
+    out = {}
+    for code, name in enumerate(SUBSETS):
+        keep = scores.subset == code
+        out[name] = vehicle_sums(SampleScores(*(getattr(scores, f.name)[keep] for f in fields(SampleScores))),
+                                 protocol)
+    return out
+
+
 def read_vehicle_sums(per_vehicle: dict):
     """(vehicle ids (V,) int64, sq_err (V, C), count (V, C)) of a result's `per_vehicle`."""
     import numpy as np

@@ -120,3 +120,9 @@ def test_rescore_rewrites_the_splits_from_stored_predictions(tmp_path, capsys):
     s = np.array([4, 9, 14, 19, 24])
     np.testing.assert_allclose(result["splits"]["overall"]["rmse_m"], 0.1 * (s + 1), rtol=RTOL)
     assert result["splits"]["overall"]["n_vehicles"] == 2 and "rescored" in result
+    subsets = result["per_vehicle_subsets"]          # added from the stored predictions
+    assert sum(len(subsets[name]["rows"]) for name in subsets) >= 2
+    assert sum(int(row.split()[-1]) for name in subsets for row in subsets[name]["rows"]) == \
+        result["splits"]["overall"]["n"][-1]
+    assert main(["rescore", "--runs", str(tmp_path / "m.json"), "--bootstrap", "10"]) == 0    # one file
+    assert "rescored" in capsys.readouterr().out

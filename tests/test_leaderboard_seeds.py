@@ -183,3 +183,54 @@ def test_runner_per_vehicle_sums_add_up_to_the_split_sums(ngsim_dir, tmp_path):
     rmse = np.sqrt(sq / count)
     np.testing.assert_allclose(rmse, overall["rmse_m"], atol=1e-6)
     assert result["code"]["numerics"] and result["code"]["model"] and result["code"]["adapter"]
+
+
+def with_subsets(result, left_sq):
+    """`result` with per-subset vehicle sums: every subset as overall, but 'left' holds vehicles 11
+    and 13 only, with squared errors left_sq (2 vehicles x 2 horizons) and one sample each."""
+    rows = {name: result["per_vehicle"] for name in SUBSETS}
+    rows["left"] = {"steps": HORIZON_STEPS, "rows": [" ".join(map(str, [v] + sq + [1, 1]))
+                                                     for v, sq in zip((11, 13), left_sq)]}
+    return dict(result, per_vehicle_subsets=rows)
+
+
+def test_paired_differences_on_the_maneuver_subsets():
+    bat = [with_subsets(r, [[4.0, 9.0], [4.0, 9.0]]) for r in BAT]
+    cv = with_subsets(CV, [[1.0, 1.0], [1.0, 4.0]])          # cv better than bat on left changes
+    text = render_group(bat + [cv], "md", reference="bat", n_boot=200)
+    block = text.split("### RMSE difference to bat per horizon on the maneuver subsets")[1]
+    assert "the subset's test vehicles" in block and "Subset sizes per horizon — keep: N = " in block
+    rows = {line.split("|")[1].strip(): line for line in block.splitlines() if line.startswith("| ")}
+    # left: cv's RMSE sqrt((1 + 1) / 2) = 1 and sqrt((1 + 4) / 2) against bat's 2 and 3 on both vehicles
+    assert "| -1.00 [" in rows["left"] and f"| {math.sqrt(2.5) - 3:+.2f} [" in rows["left"]
+    diff, low, high = paired_bootstrap([cv], bat, n_boot=200, subset="left")
+    # the same as a paired bootstrap of results whose only vehicles are those of the subset
+    only_left = [dict(r, per_vehicle=r["per_vehicle_subsets"]["left"]) for r in [cv] + bat]
+    np.testing.assert_array_equal(np.array([diff, low, high]),
+                                  np.array(paired_bootstrap(only_left[:1], only_left[1:], n_boot=200)))
+    keep = rows["keep"].split("|")[4:6]                      # keep is overall here: the overall differences
+    overall = text.split("### RMSE difference to bat per horizon (overall)")[1].split("###")[0]
+    cv_overall = next(line for line in overall.splitlines() if line.startswith("| cv"))
+    assert keep == cv_overall.split("|")[3:5]
+
+
+def test_paired_subsets_are_left_out_with_a_note_for_results_without_their_sums():
+    text = render_group([with_subsets(r, [[1.0, 1.0], [1.0, 1.0]]) for r in BAT] + [CV], "md", reference="bat",
+                        n_boot=50)
+    assert "RMSE difference to bat per horizon (overall)" in text
+    assert "on the maneuver subsets: not shown" in text and ": cv seed 0; `bench rescore" in text
+    assert "### RMSE difference to bat per horizon on the maneuver subsets" not in text
+
+
+def test_runner_per_subset_vehicle_sums_add_up_to_each_subset(ngsim_dir, tmp_path):
+    assert main(["run", "--models", "cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--out",
+                 str(tmp_path / "r"), "--no-progress", "--bootstrap", "5"]) == 0
+    (path,) = (tmp_path / "r").glob("*.json")
+    result = json.loads(path.read_text())
+    assert set(result["per_vehicle_subsets"]) == set(SUBSETS)
+    for name in SUBSETS:
+        split, pv = result["splits"][name], result["per_vehicle_subsets"][name]
+        vehicles, sq, count = read_vehicle_sums(pv)
+        assert len(vehicles) == split["n_vehicles"]
+        np.testing.assert_allclose(sq.sum(0), np.asarray(split["sums"]["sq_err"])[pv["steps"]], rtol=1e-6)
+        assert count.sum(0).tolist() == split["n"]
