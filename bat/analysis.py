@@ -483,7 +483,7 @@ class BehaviourAnalysis(Analysis):
         from benchmark import registry
         from benchmark.cli import check_device, parse_sets
         from benchmark.results import safe_name
-        from benchmark.runner import RunConfig, fitted_model, prepare_run
+        from benchmark.runner import RunConfig, fitted_model, prepare_run, training_lock
         from benchmark.units import FT
 
         check_device(args.device)
@@ -503,7 +503,8 @@ class BehaviourAnalysis(Analysis):
             notes.append(f"learned behaviour vector: not measured, model '{args.model}' has no "
                          "behaviour_vectors(batch)")
         if learned:
-            predictor, _, splits, _, _ = fitted_model(cfg, args.model, prep)
+            with training_lock(cfg, args.model, prep):
+                predictor, _, splits, _, _ = fitted_model(cfg, args.model, prep)
         else:                                   # an untrained instance: its graph rule and row features
             from benchmark.contracts import FitContext
             from benchmark.runner import with_row_features

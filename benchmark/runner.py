@@ -344,12 +344,17 @@ def fitted_model(cfg: RunConfig, name: str, prep: Prepared):
     return predictor, train_splits, splits, train, time.perf_counter() - start
 
 
-def run_model(cfg, name, prep: Prepared, key, path) -> dict:
-    """Fit (or resume) and score model `name`, write its result at `path`; InUse if another process
-    is running the same training now (a second sweep over the same grid, say)."""
+def training_lock(cfg: RunConfig, name: str, prep: Prepared):
+    """The lock (a context manager) that a process holds while it fits or scores model `name` of
+    `cfg`: entering raises InUse while another process holds it (a second sweep over the same grid)."""
     workdir = checkpoint_dir(name, training_key(cfg, name, prep))
-    lock = workdir.parent / f"{workdir.name}.lock"
-    with exclusive(lock, f"{name} on {cfg.dataset}, seed {cfg.seed} ({cfg.profile})"):
+    what = f"{name} on {cfg.dataset}, seed {cfg.seed} ({cfg.profile})"
+    return exclusive(workdir.parent / f"{workdir.name}.lock", what)
+
+
+def run_model(cfg, name, prep: Prepared, key, path) -> dict:
+    """Fit (or resume) and score model `name`, write its result at `path`, under `training_lock`."""
+    with training_lock(cfg, name, prep):
         return _run_model(cfg, name, prep, key, path)
 
 
