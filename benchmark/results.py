@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import platform
@@ -196,13 +197,29 @@ def load_results(runs_dir: Path) -> list[dict]:
     return [read_result(path) for path in result_files(runs_dir)]
 
 
-def git_commit() -> str | None:
+def _git(*args) -> str | None:
     here = Path(__file__).resolve().parent
     try:
-        done = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+        done = subprocess.run(["git", *args], cwd=here, capture_output=True, text=True, timeout=5)
     except (OSError, subprocess.TimeoutExpired):
         return None
-    return done.stdout.strip() or None
+    return done.stdout.strip() if done.returncode == 0 else None
+
+
+@functools.cache
+def git_state() -> tuple[str | None, bool | None]:
+    """(commit, whether tracked files differed from it) of the checkout this code was loaded from,
+    read once per process (the runner reads it as its first model starts), so that a long run
+    records the code it runs, not a commit made while it ran. (None, None) outside a git checkout."""
+    commit = _git("rev-parse", "HEAD") or None
+    if commit is None:
+        return None, None
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    return commit, None if status is None else bool(status)
+
+
+def git_commit() -> str | None:
+    return git_state()[0]
 
 
 def provenance() -> dict:
@@ -213,7 +230,7 @@ def provenance() -> dict:
         except metadata.PackageNotFoundError:
             versions[pkg] = None
     out = {"versions": versions, "python": sys.version.split()[0], "platform": platform.platform(),
-           "git_commit": git_commit()}
+           "git_commit": git_commit(), "git_dirty": git_state()[1]}
     if "torch" in sys.modules:
         # a torch training is reproducible bit for bit at the same intra-op thread count only
         # (another count changes the order of the reductions, hence the trained network)

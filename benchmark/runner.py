@@ -27,6 +27,7 @@ from benchmark.protocol import canonical_field, with_overrides
 from benchmark.results import (
     code_identity,
     config_key,
+    git_state,
     provenance,
     result_path,
     subset_vehicle_sums,
@@ -359,6 +360,7 @@ def run_model(cfg, name, prep: Prepared, key, path) -> dict:
 
 
 def _run_model(cfg, name, prep: Prepared, key, path) -> dict:
+    git_state()                       # the commit of the code as it starts, for the provenance
     cls = registry.model(name)
     protocol, options = prep.protocol, prep.model_options[name]
     predictor, train_splits, splits, train, train_seconds = fitted_model(cfg, name, prep)

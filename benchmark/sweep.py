@@ -605,7 +605,9 @@ def run_local(sweep: Sweep, todo: list[Plan]) -> list[dict]:
     track = Progress(len(todo), sweep.workers, {id(p): p.estimate_s for p in todo})
     outcomes = []
     try:
-        pool = ProcessPoolExecutor(max_workers=sweep.workers, mp_context=multiprocessing.get_context("spawn"))
+        # a fresh process per cell: each cell runs (and records) the code as it is when the cell starts
+        pool = ProcessPoolExecutor(max_workers=sweep.workers, mp_context=multiprocessing.get_context("spawn"),
+                                   max_tasks_per_child=1)
     finally:
         for var, value in saved.items():
             if value is None:
