@@ -114,10 +114,32 @@ def atomic_dir(path) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+LOCK_ATTEMPTS, LOCK_RETRY_S = 5, 0.1
+
+
 class InUse(BenchError):
     """Another running process holds the lock of the work asked for (exit code 1: not bad input)."""
 
     exit_code = 1
+
+
+def lock_holder(lock_path) -> str | None:
+    """Who holds the `exclusive` lock at `lock_path` ("pid N, since ..."), None if nobody does (or
+    the platform has no fcntl). Takes the lock for an instant when it is free."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    path = Path(lock_path)
+    if not path.is_file():
+        return None
+    with open(path) as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return fh.read().strip() or "pid unknown"
+        fcntl.flock(fh, fcntl.LOCK_UN)
+    return None
 
 
 @contextmanager
@@ -137,13 +159,18 @@ def exclusive(lock_path, what: str) -> Iterator[None]:
     path = Path(lock_path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a+") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            fh.seek(0)
-            holder = fh.read().strip() or "pid unknown"
-            raise InUse(f"{what} is being run by another bench process ({holder}; lock {path}): "
-                        "wait for it or stop it, then rerun") from None
+        for attempt in range(LOCK_ATTEMPTS):
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if attempt + 1 < LOCK_ATTEMPTS:     # `lock_holder` holds a free lock for an instant
+                    time.sleep(LOCK_RETRY_S)
+                    continue
+                fh.seek(0)
+                holder = fh.read().strip() or "pid unknown"
+                raise InUse(f"{what} is being run by another bench process ({holder}; lock {path}): "
+                            "wait for it or stop it, then rerun") from None
         fh.seek(0)
         fh.truncate()
         fh.write(f"pid {os.getpid()}, since {time.strftime('%Y-%m-%d %H:%M:%S %Z')}\n")

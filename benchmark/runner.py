@@ -345,12 +345,17 @@ def fitted_model(cfg: RunConfig, name: str, prep: Prepared):
     return predictor, train_splits, splits, train, time.perf_counter() - start
 
 
+def lock_path(name: str, key: str) -> Path:
+    """The lock file of model `name`'s training for training key `key` (beside its checkpoints)."""
+    workdir = checkpoint_dir(name, key)
+    return workdir.parent / f"{workdir.name}.lock"
+
+
 def training_lock(cfg: RunConfig, name: str, prep: Prepared):
     """The lock (a context manager) that a process holds while it fits or scores model `name` of
     `cfg`: entering raises InUse while another process holds it (a second sweep over the same grid)."""
-    workdir = checkpoint_dir(name, training_key(cfg, name, prep))
     what = f"{name} on {cfg.dataset}, seed {cfg.seed} ({cfg.profile})"
-    return exclusive(workdir.parent / f"{workdir.name}.lock", what)
+    return exclusive(lock_path(name, training_key(cfg, name, prep)), what)
 
 
 def run_model(cfg, name, prep: Prepared, key, path) -> dict:

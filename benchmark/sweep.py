@@ -78,6 +78,7 @@ class Plan:
     estimate_s: float | None = None
     estimate_from: str = ""
     resume: dict | None = None        # what the cell's training checkpoint says (saved_progress)
+    running: str | None = None        # "pid N, since ..." when another process is running the cell now
     step_cap: int | None = None       # the converge profile's max_steps for this cell
 
 
@@ -267,7 +268,8 @@ def plan(sweep: Sweep, dry_run: bool = False) -> list[Plan]:
     training checkpoint got is read too (`Plan.resume`, for the estimates).
     """
     from benchmark.checkpoints import saved_progress
-    from benchmark.runner import checkpoint_dir, finished, planned
+    from benchmark.files import lock_holder
+    from benchmark.runner import checkpoint_dir, finished, lock_path, planned
 
     fingerprints, plans = {}, []
     for cell in sweep.cells:
@@ -289,6 +291,7 @@ def plan(sweep: Sweep, dry_run: bool = False) -> list[Plan]:
         p = Plan(cell, key, path, finished(path, key) is not None)
         if not p.done:
             p.resume = saved_progress(checkpoint_dir(cell.model, key))
+            p.running = lock_holder(lock_path(cell.model, key))
             p.step_cap = settings.get("max_steps") if cell.profile == "converge" else None
         plans.append(p)
     paths = [p.path for p in plans]
@@ -370,10 +373,11 @@ def resume_state(p: Plan) -> str:
         return ""
     if "unreadable" in r:
         return f", checkpoint unreadable ({r['unreadable']})"
+    where = "last checkpoint at" if p.running else "resumes at"
     if "step" in r:
         cap = f" of at most {p.step_cap:,}" if p.step_cap else ""
-        return f", resumes at step {r['step']:,}{cap} ({r['phase']} phase, {fmt_seconds(r['seconds'])} trained)"
-    return f", resumes after epoch {r['epochs_done']}"
+        return f", {where} step {r['step']:,}{cap} ({r['phase']} phase, {fmt_seconds(r['seconds'])} trained)"
+    return f", {where} the end of epoch {r['epochs_done']}"
 
 
 def describe(plans: list[Plan], workers: int) -> str:
@@ -381,6 +385,8 @@ def describe(plans: list[Plan], workers: int) -> str:
     lines = []
     for i, p in enumerate(plans, 1):
         state = {True: "done", False: "to run", None: "result exists (data not made yet, so not checked)"}[p.done]
+        if p.running:
+            state = f"running in another process ({p.running})"
         state += resume_state(p)
         if p.done is not False:
             est = ""

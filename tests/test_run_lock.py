@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from benchmark.cli import main
-from benchmark.files import InUse, exclusive
+from benchmark.files import InUse, exclusive, lock_holder
 from benchmark.runner import RunConfig, checkpoint_dir, prepare_run, training_key
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -26,6 +26,28 @@ def test_a_held_lock_refuses_a_second_holder_and_is_released(tmp_path):
         assert caught.value.exit_code == 1
     with exclusive(lock, "again"):                 # released at the end of the block
         pass
+    assert lock_holder(lock) is None and lock_holder(tmp_path / "no such.lock") is None
+    with exclusive(lock, "x"):
+        assert lock_holder(lock).startswith(f"pid {os.getpid()}, since ")
+
+
+def test_a_lock_held_for_an_instant_is_waited_for(tmp_path):
+    """`lock_holder` (the dry run's probe) takes a free lock for an instant: a run starting then waits."""
+    import threading
+
+    lock, held = tmp_path / "cell.lock", threading.Event()
+
+    def brief_holder():
+        with exclusive(lock, "probe"):
+            held.set()
+            time.sleep(0.15)
+
+    thread = threading.Thread(target=brief_holder)
+    thread.start()
+    held.wait(5)
+    with exclusive(lock, "the run"):
+        pass
+    thread.join()
 
 
 def test_a_killed_holder_leaves_no_lock(tmp_path):

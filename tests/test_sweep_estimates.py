@@ -82,3 +82,11 @@ def test_simulated_data_is_ready_only_once_made(tmp_path):
     (tmp_path / "meta.json").write_text("{}")
     assert sim.data_ready(tmp_path, {})
     assert registry.dataset("ngsim").data_ready(tmp_path, {})      # files on disk are what they are
+
+
+def test_a_cell_running_elsewhere_is_named_with_its_last_checkpoint():
+    busy = plan("bat", 0, resume={"step": 7500, "phase": "nll", "seconds": 10734.9}, cap=20000)
+    busy.running = "pid 22618, since 2026-12-17 21:36:29 UTC"
+    listing = describe([busy], workers=2)
+    assert ("running in another process (pid 22618, since 2026-12-17 21:36:29 UTC), last checkpoint at step "
+            "7,500 of at most 20,000 (nll phase, 2h58m trained)") in listing
