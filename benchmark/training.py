@@ -428,7 +428,9 @@ class TorchPredictor(Predictor):
         return total / count
 
     def train_step(self, inputs: TensorBatch, optimizer, phase: str, grad_clip: float | None) -> float:
-        """One optimisation step on one batch of tensors; returns the batch loss."""
+        """One optimisation step on one batch of tensors, the network in training mode (a validation
+        pass in between leaves it in eval mode); returns the batch loss."""
+        self.network.train()
         optimizer.zero_grad(set_to_none=True)
         loss = self.loss(self.network(inputs), inputs, phase)
         if not torch.isfinite(loss):

@@ -194,3 +194,50 @@ def test_test_stride_keeps_every_kth_frame_of_the_test_split_only(ngsim_dir):
     assert np.array_equal(strided["test"].positions, full["test"].positions[frames % 4 == 0])
     for name in ("train", "val"):
         assert np.array_equal(strided[name].positions, full[name].positions)
+
+
+class RecordsMode(TinyModel):
+    """Records whether the network was in training mode at each optimisation step's forward."""
+
+    def build_network(self):
+        network = super().build_network()
+        self.modes = []
+        network.register_forward_pre_hook(lambda module, args: self.modes.append(module.training)
+                                          if torch.is_grad_enabled() else None)
+        return network
+
+
+@pytest.mark.parametrize("profile", ["converge", "quick"])
+def test_every_training_step_runs_in_training_mode(profile):
+    """The validation passes put the network in eval mode; a training step after one must not stay
+    there (a maneuver model then decodes every mode in training, and cuDNN refuses the backward)."""
+    options = {"eval_every": "2", "patience": "6", "max_steps": "8", "max_pretrain_steps": "4",
+               "max_val_batches": "1"} if profile == "converge" else {}
+    model = RecordsMode(FitContext(PROTOCOL, profile=profile, progress=False, options=options)).fit(TRAIN, VAL)
+    assert len(model.modes) >= 8 and all(model.modes)
+
+
+@pytest.mark.parametrize("name", ["cslstm", "slstm", "bat"])
+def test_models_without_mode_dependent_layers_train_the_same_bits_in_eval_mode(name, one_thread):
+    """Why the converge results trained before the fix above stand: these networks have no dropout,
+    normalisation or mode switch, so a step in eval mode computes the same loss and gradients, bit
+    for bit, as in training mode (CPU). CS-LSTM(M) decodes every mode in eval mode: not the same bits."""
+    import copy
+
+    from benchmark import registry
+    from benchmark.testing import synthetic_batch
+    from benchmark.training import TensorBatch
+
+    protocol = Protocol()
+    predictor = registry.model(name)(FitContext(protocol, profile="converge", progress=False))
+    network = predictor.build_network()
+    batch = TensorBatch.from_batch(synthetic_batch(32, protocol, seed=1), "cpu")
+    grads = {}
+    for mode in ("train", "eval"):
+        copy_ = copy.deepcopy(network)
+        getattr(copy_, mode)()
+        loss = predictor.loss(copy_(batch), batch, "nll")
+        loss.backward()
+        grads[mode] = [float(loss)] + [q.grad for q in copy_.parameters() if q.grad is not None]
+    assert grads["train"][0] == grads["eval"][0]
+    assert all(torch.equal(a, b) for a, b in zip(grads["train"][1:], grads["eval"][1:], strict=True))
