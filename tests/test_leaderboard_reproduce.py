@@ -57,7 +57,7 @@ def data_dir_of(result) -> Path | None:
 
 def why_not_checked(result) -> str | None:
     if result["model"] not in CHEAP_MODELS:
-        return f"{result['model']}: neural training, not cheap to recompute"
+        return f"{result['model']}: not one of the models cheap to recompute ({', '.join(CHEAP_MODELS)})"
     if result["dataset"] == "sim-us101":
         return ("sim-us101 must be simulated first (expensive); its committed results come from an older "
                 "6-minute world and are regenerated with the current one")
