@@ -123,20 +123,32 @@ class InUse(BenchError):
     exit_code = 1
 
 
-def lock_holder(lock_path) -> str | None:
-    """Who holds the `exclusive` lock at `lock_path` ("pid N, since ..."), None if nobody does (or
-    the platform has no fcntl). Takes the lock for an instant when it is free."""
+def _fcntl():
+    """The fcntl module, or None on a platform without it (not POSIX: nothing to lock with)."""
     try:
         import fcntl
     except ImportError:
         return None
-    path = Path(lock_path)
-    if not path.is_file():
+    return fcntl
+
+
+def _try_lock(fcntl, fh) -> bool:
+    """Take the exclusive lock of open file `fh` if it is free; False if another holds it."""
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
+
+
+def lock_holder(lock_path) -> str | None:
+    """Who holds the `exclusive` lock at `lock_path` ("pid N, since ..."), None if nobody does (or
+    the platform has no fcntl). Takes the lock for an instant when it is free."""
+    fcntl, path = _fcntl(), Path(lock_path)
+    if fcntl is None or not path.is_file():
         return None
     with open(path) as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+        if not _try_lock(fcntl, fh):
             return fh.read().strip() or "pid unknown"
         fcntl.flock(fh, fcntl.LOCK_UN)
     return None
@@ -151,26 +163,23 @@ def exclusive(lock_path, what: str) -> Iterator[None]:
     run leaves none behind and the file's presence means nothing. The file records the holder's
     pid and start time for the message. On a platform without fcntl the block runs unlocked.
     """
-    try:
-        import fcntl
-    except ImportError:                              # not POSIX: nothing to lock with
+    fcntl = _fcntl()
+    if fcntl is None:
         yield
         return
     path = Path(lock_path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a+") as fh:
         for attempt in range(LOCK_ATTEMPTS):
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if _try_lock(fcntl, fh):
                 break
-            except BlockingIOError:
-                if attempt + 1 < LOCK_ATTEMPTS:     # `lock_holder` holds a free lock for an instant
-                    time.sleep(LOCK_RETRY_S)
-                    continue
-                fh.seek(0)
-                holder = fh.read().strip() or "pid unknown"
-                raise InUse(f"{what} is being run by another bench process ({holder}; lock {path}): "
-                            "wait for it or stop it, then rerun") from None
+            if attempt + 1 < LOCK_ATTEMPTS:         # `lock_holder` holds a free lock for an instant
+                time.sleep(LOCK_RETRY_S)
+                continue
+            fh.seek(0)
+            holder = fh.read().strip() or "pid unknown"
+            raise InUse(f"{what} is being run by another bench process ({holder}; lock {path}): "
+                        "wait for it or stop it, then rerun")
         fh.seek(0)
         fh.truncate()
         fh.write(f"pid {os.getpid()}, since {time.strftime('%Y-%m-%d %H:%M:%S %Z')}\n")

@@ -80,17 +80,7 @@ def vehicle_sums(scores, protocol) -> dict:
 def subset_vehicle_sums(scores, protocol) -> dict:
     """`vehicle_sums` of each maneuver subset ({"keep": {...}, "merge": ..., "left": ..., "right": ...}),
     for paired comparisons per subset; a vehicle appears in the subsets it has samples in."""
-    from dataclasses import fields
-
-    from benchmark.protocol import SUBSETS
-    from benchmark.scoring import SampleScores
-
-    out = {}
-    for code, name in enumerate(SUBSETS):
-        keep = scores.subset == code
-        out[name] = vehicle_sums(SampleScores(*(getattr(scores, f.name)[keep] for f in fields(SampleScores))),
-                                 protocol)
-    return out
+    return {name: vehicle_sums(part, protocol) for name, part in scores.by_subset()}
 
 
 def read_vehicle_sums(per_vehicle: dict):

@@ -40,6 +40,12 @@ class SampleScores:
     def concatenate(cls, parts):
         return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)))
 
+    def by_subset(self):
+        """(subset name, the scores of its samples) for each maneuver subset, in SUBSETS order."""
+        for code, name in enumerate(SUBSETS):
+            keep = self.subset == code
+            yield name, SampleScores(*(getattr(self, f.name)[keep] for f in fields(SampleScores)))
+
 
 def score_batch(pred: Prediction, batch: Batch, protocol: Protocol) -> SampleScores:
     return score_arrays(pred, batch.fut, batch.fut_mask, batch.lat, batch.lon, batch.subset, protocol, batch.ids)
@@ -130,8 +136,6 @@ def summarise_group(s: SampleScores, protocol: Protocol, n_boot: int, seed: int)
 def summarise(s: SampleScores, protocol: Protocol, n_boot: int = 200, seed: int = 0) -> dict:
     """{'overall' | 'keep' | 'merge' | 'left' | 'right': summary}; the four subsets partition overall."""
     out = {"overall": summarise_group(s, protocol, n_boot, seed)}
-    for code, name in enumerate(SUBSETS):
-        keep = s.subset == code
-        part = SampleScores(*(getattr(s, f.name)[keep] for f in fields(SampleScores)))
+    for name, part in s.by_subset():
         out[name] = summarise_group(part, protocol, n_boot, seed)
     return out

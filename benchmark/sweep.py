@@ -27,6 +27,7 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
+from statistics import median_high as median
 
 from benchmark.errors import BenchError, one_line
 from benchmark.files import atomic_dir, atomic_write
@@ -307,11 +308,6 @@ def result_seconds(result: dict) -> tuple[float, float]:
     train = float(result.get("train_seconds", 0))
     train = max(train, float((result.get("training") or {}).get("wall_seconds", 0)))
     return train, float(result.get("eval_seconds", 0))
-
-
-def median(values: list) -> float:
-    ordered = sorted(values)
-    return ordered[len(ordered) // 2]
 
 
 def add_estimates(plans: list[Plan], previous: list[dict]):
