@@ -9,6 +9,7 @@ from pathlib import Path
 
 from benchmark import registry
 from benchmark.errors import BenchError, UnknownName
+from benchmark.interrupt import Interrupted
 
 DEFAULT_DATASET = "sim-us101"
 
@@ -449,6 +450,9 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
+    except Interrupted as exc:              # stopped on request, its work saved: not an error
+        print(f"bench: {exc}", file=sys.stderr)
+        return exc.exit_code
     except BenchError as exc:
         print(f"bench: error: {exc}", file=sys.stderr)
         return exc.exit_code

@@ -24,11 +24,15 @@ the steps, epochs, wall seconds, the validation curve and the stopping reason (`
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
+
+from benchmark.interrupt import Interrupted, graceful_stop
+from benchmark.prefetch import prefetch
 
 CONVERGE_RULE: dict = {
     "eval_every": 500,             # steps between two validation checks
@@ -127,40 +131,15 @@ def fit_converge(predictor, train, val, hp: dict, optimizer, scheduler, run, che
     `run` carries `best_network` (a CPU state dict) and `state` (a resumed ConvergeState or None).
     Returns the final state; the caller loads `run.best_network`.
     """
-    from benchmark.prefetch import prefetch
-    from benchmark.training import TensorBatch
-
+    if run.state is not None:
+        print(f"{predictor.name}: converge training resumes from its checkpoint at step {run.state.step:,}",
+              file=sys.stderr, flush=True)
     state = run.state or ConvergeState(phase=phases_of(hp)[0])
-    batch_size = hp["batch_size"]
-    run.n_batches = math.ceil(len(train) / batch_size)
+    run.n_batches = math.ceil(len(train) / hp["batch_size"])
     bar = predictor.progress_bar(total=hp["max_steps"], initial=state.step,
                                  desc=f"{predictor.name} converge", unit="step")
-    while state.stop_reason is None:
-        order = np.random.default_rng([predictor.context.seed, state.epoch]).permutation(len(train))
-        started = time.perf_counter()
-        first = state.batches_done
-        batches = prefetch((train.gather(order[b * batch_size:(b + 1) * batch_size])
-                            for b in range(first, run.n_batches)), TensorBatch.from_batch, predictor.device)
-        for b, inputs in enumerate(batches, start=first):
-            loss = predictor.train_step(inputs, optimizer, state.phase, hp["grad_clip"])
-            if scheduler is not None:
-                scheduler.step(state.epoch + (b + 1) / run.n_batches)
-            state.step, state.batches_done = state.step + 1, b + 1
-            state.train_loss_sum += loss * len(inputs)
-            state.train_count += len(inputs)
-            bar.update(1)
-            if state.step % hp["eval_every"] == 0:
-                state.seconds += time.perf_counter() - started
-                started = time.perf_counter()
-                evaluation(predictor, state, val, hp, run, optimizer.param_groups[0]["lr"])
-                bar.set_postfix(phase=state.phase, val=f"{state.curve[-1]['val_loss']:.4g}")
-                checkpoint(state)
-                if state.stop_reason is not None:
-                    break
-        else:
-            state.seconds += time.perf_counter() - started
-            state.epoch, state.batches_done = state.epoch + 1, 0
-            checkpoint(state)
+    with graceful_stop() as stop:
+        _train_until_stopped(predictor, train, val, hp, optimizer, scheduler, run, checkpoint, state, bar, stop)
     bar.close()
     if run.best_network is None:            # stopped right after a phase switch: keep the last weights
         from benchmark.checkpoints import cpu_copy as _cpu_copy
@@ -168,6 +147,53 @@ def fit_converge(predictor, train, val, hp: dict, optimizer, scheduler, run, che
         run.best_network = _cpu_copy(predictor.network.state_dict())
         state.best_step = state.step
     return state
+
+
+def _train_until_stopped(predictor, train, val, hp, optimizer, scheduler, run, checkpoint, state, bar, stop):
+    """The steps of `fit_converge`, from `state` until the rule stops them. When `stop` (a
+    `graceful_stop` request) is set, the step under way finishes, the checkpoint is written at it
+    and Interrupted is raised: a resumed run goes on from that step as if never stopped."""
+    # imported here: benchmark.training imports this module
+    from benchmark.training import TensorBatch
+
+    batch_size = hp["batch_size"]
+    while state.stop_reason is None:
+        order = np.random.default_rng([predictor.context.seed, state.epoch]).permutation(len(train))
+        started = time.perf_counter()
+        first = state.batches_done
+        batches = iter(prefetch((train.gather(order[b * batch_size:(b + 1) * batch_size])
+                                 for b in range(first, run.n_batches)), TensorBatch.from_batch, predictor.device))
+        try:
+            for b, inputs in enumerate(batches, start=first):
+                loss = predictor.train_step(inputs, optimizer, state.phase, hp["grad_clip"])
+                if scheduler is not None:
+                    scheduler.step(state.epoch + (b + 1) / run.n_batches)
+                state.step, state.batches_done = state.step + 1, b + 1
+                state.train_loss_sum += loss * len(inputs)
+                state.train_count += len(inputs)
+                bar.update(1)
+                if state.step % hp["eval_every"] == 0:
+                    state.seconds += time.perf_counter() - started
+                    started = time.perf_counter()
+                    evaluation(predictor, state, val, hp, run, optimizer.param_groups[0]["lr"])
+                    bar.set_postfix(phase=state.phase, val=f"{state.curve[-1]['val_loss']:.4g}")
+                    checkpoint(state)
+                    if state.stop_reason is not None:
+                        return
+                if stop.requested:
+                    # a checkpoint after an epoch's last batch (batches_done == n_batches) resumes
+                    # into the epoch rollover below, as the uninterrupted loop does
+                    state.seconds += time.perf_counter() - started
+                    checkpoint(state)
+                    bar.close()
+                    raise Interrupted(f"{predictor.name}: converge training stopped by {stop.requested} at step "
+                                      f"{state.step:,} of at most {hp['max_steps']:,}; its checkpoint is saved: "
+                                      "run the same command again to resume from that step", stop.signum)
+        finally:
+            batches.close()
+        state.seconds += time.perf_counter() - started
+        state.epoch, state.batches_done = state.epoch + 1, 0
+        checkpoint(state)
 
 
 def _finite(value):

@@ -31,6 +31,7 @@ from statistics import median_high as median
 
 from benchmark.errors import BenchError, one_line
 from benchmark.files import atomic_dir, atomic_write
+from benchmark.interrupt import Interrupted, graceful_stop, ignore_signals, stop_was_requested
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 GRID_KEYS = {"models", "datasets", "dataset", "seeds", "set", "set_grid", "data_dir", "protocol", "profile",
@@ -426,7 +427,7 @@ def set_threads(threads: int):
 def run_cell(cell: Cell, out: str, n_boot: int, log_path: str, threads: int) -> dict:
     """Run one cell with the runner, stdout and stderr (with its progress) into `log_path`.
 
-    Returns {"status": "done" | "reused" | "failed", "error": one line, "seconds": wall time}.
+    Returns {"status": "done" | "reused" | "failed" | "interrupted", "error": one line, "seconds": wall time}.
     """
     from benchmark.runner import run
 
@@ -437,8 +438,13 @@ def run_cell(cell: Cell, out: str, n_boot: int, log_path: str, threads: int) -> 
         print(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} {cell.label()} [{cell.protocol}, {cell.profile}], "
               f"{threads} thread(s)", flush=True)
         try:
+            if stop_was_requested():
+                raise Interrupted("not started: the sweep was asked to stop")
             run(cell.run_config(out, n_boot, progress=True))
             status, error = "done", ""
+        except Interrupted as exc:
+            status, error = "interrupted", str(exc)
+            print(f"bench: {exc}")
         except BenchError as exc:
             status, error = "failed", str(exc)
             print(f"bench: error: {exc}")
@@ -519,10 +525,10 @@ def prepare_indexes(plans: list[Plan], out, n_boot: int, progress: bool = True):
 class Progress:
     def __init__(self, total: int, workers: int, estimates: dict):
         self.total, self.workers, self.estimates = total, workers, estimates
-        self.done, self.failed, self.start, self.durations = 0, 0, time.perf_counter(), []
+        self.done, self.failed, self.stopped, self.start, self.durations = 0, 0, 0, time.perf_counter(), []
 
     def line(self, what: str) -> str:
-        finished = self.done + self.failed
+        finished = self.done + self.failed + self.stopped
         left = self.total - finished
         running = min(self.workers, left)
         elapsed = time.perf_counter() - self.start
@@ -597,47 +603,79 @@ def log_path(sweep: Sweep, p: Plan) -> Path:
 
 
 def run_local(sweep: Sweep, todo: list[Plan]) -> list[dict]:
+    """Run the cells in `sweep.workers` worker processes, a fresh one per cell, at most one cell
+    per worker handed out at a time.
+
+    The first SIGINT or SIGTERM of the sweep starts no further cell and asks the running ones to
+    stop at their next training step (a shared event the workers watch; they ignore the signals
+    themselves): each saves its checkpoint, and Interrupted is raised once they have all returned.
+    A second Ctrl-C kills the workers at once.
+    """
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     threads = max(1, cores() // sweep.workers)
     saved = {var: os.environ.get(var) for var in THREAD_VARIABLES}
     for var in THREAD_VARIABLES:                        # inherited by the spawned workers
         os.environ[var] = str(threads)
     track = Progress(len(todo), sweep.workers, {id(p): p.estimate_s for p in todo})
-    outcomes = []
+    context = multiprocessing.get_context("spawn")
+    stop_event = context.Event()
     try:
         # a fresh process per cell: each cell runs (and records) the code as it is when the cell starts
-        pool = ProcessPoolExecutor(max_workers=sweep.workers, mp_context=multiprocessing.get_context("spawn"),
-                                   max_tasks_per_child=1)
+        pool = ProcessPoolExecutor(max_workers=sweep.workers, mp_context=context, max_tasks_per_child=1,
+                                   initializer=ignore_signals, initargs=(stop_event,))
     finally:
         for var, value in saved.items():
             if value is None:
                 os.environ.pop(var, None)
             else:
                 os.environ[var] = value
+    waiting, running, outcomes = list(todo), {}, []
+    message = "no new cell starts; the running ones stop at their next training step and save a checkpoint"
     try:
-        futures = {pool.submit(run_cell, p.cell, str(sweep.out), sweep.n_boot, str(log_path(sweep, p)), threads): p
-                   for p in todo}
-        for future in as_completed(futures):
-            p = futures[future]
-            try:
-                outcome = future.result()
-            except Exception as exc:                     # the worker process itself died
-                outcome = {"status": "failed", "error": f"worker died: {type(exc).__name__}: {one_line(exc)}",
-                           "seconds": None}
-            outcomes.append(_record(track, p, outcome, log_path(sweep, p)))
+        with graceful_stop(message) as stop:
+            while waiting or running:
+                if stop.requested:
+                    stop_event.set()
+                while waiting and len(running) < sweep.workers and not stop.requested:
+                    p = waiting.pop(0)
+                    running[pool.submit(run_cell, p.cell, str(sweep.out), sweep.n_boot, str(log_path(sweep, p)),
+                                        threads)] = p
+                if not running:
+                    break
+                finished, _ = wait(running, timeout=1.0, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    p = running.pop(future)
+                    outcomes.append(_record(track, p, _outcome(future), log_path(sweep, p)))
     except BaseException:
+        for worker in multiprocessing.active_children():
+            worker.kill()
         pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown()
+    if stop.requested:
+        stopped = sum(o["status"] == "interrupted" for o in outcomes)
+        raise Interrupted(f"sweep stopped by {stop.requested}: {stopped} running cell(s) saved a checkpoint and "
+                          f"{len(waiting)} did not start; results finished so far are written; rerun the sweep to "
+                          "resume", stop.signum)
     return outcomes
+
+
+def _outcome(future) -> dict:
+    try:
+        return future.result()
+    except Exception as exc:                     # the worker process itself died
+        return {"status": "failed", "error": f"worker died: {type(exc).__name__}: {one_line(exc)}", "seconds": None}
 
 
 def _record(track: Progress, p: Plan, outcome: dict, log: Path) -> dict:
     if outcome["status"] == "failed":
         track.failed += 1
         what = f"FAILED {p.cell.label()}: {outcome['error']}"
+    elif outcome["status"] == "interrupted":
+        track.stopped += 1
+        what = f"stopped {p.cell.label()}: {outcome['error']}"
     else:
         track.done += 1
         if outcome.get("seconds") is not None:

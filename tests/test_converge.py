@@ -5,6 +5,9 @@ train_stride protocol field."""
 from __future__ import annotations
 
 import math
+import os
+import signal
+import threading
 from types import SimpleNamespace
 
 import numpy as np
@@ -14,6 +17,7 @@ import torch
 from benchmark import converge
 from benchmark.contracts import FitContext
 from benchmark.errors import BenchError
+from benchmark.interrupt import Interrupted, StopRequest, graceful_stop
 from benchmark.protocol import Protocol
 from benchmark.windowing import split_sets
 from tests.test_training import PROTOCOL, TRAIN, VAL, TinyModel, params, same_params
@@ -129,6 +133,69 @@ def test_an_interrupted_converge_run_resumes_bit_identically(tmp_path):
     a, b = resumed.training_report(), uninterrupted.training_report()
     assert [c["val_loss"] for c in a["curve"]] == [c["val_loss"] for c in b["curve"]]
     assert a["stop_reason"] == b["stop_reason"] and a["steps"] == b["steps"]
+
+
+class SignalledAt(TinyModel):
+    """Sends its own process `signum` during training step `at` (as a user's kill would)."""
+
+    at, signum = 7, signal.SIGTERM
+
+    def train_step(self, inputs, optimizer, phase, grad_clip):
+        self.steps_taken = getattr(self, "steps_taken", 0) + 1
+        if self.steps_taken == self.at:
+            # without a handler the signal would end the test process instead of failing the test
+            assert signal.getsignal(self.signum) not in (signal.SIG_DFL, signal.SIG_IGN), "no stop handler"
+            os.kill(os.getpid(), self.signum)
+        return super().train_step(inputs, optimizer, phase, grad_clip)
+
+
+@pytest.mark.parametrize("at", [7, 4])          # mid-epoch; an epoch's last batch (4 batches of 16)
+def test_a_signal_stops_at_the_step_under_way_and_resuming_loses_nothing(tmp_path, at):
+    options = {"eval_every": "3", "patience": "6", "max_steps": "14", "max_pretrain_steps": "6",
+               "max_val_batches": "1"}
+    ctx = FitContext(PROTOCOL, profile="converge", workdir=tmp_path, progress=False, options=options)
+    before = signal.getsignal(signal.SIGTERM)
+    stopped = type("Stopped", (SignalledAt,), {"at": at})(ctx)
+    with pytest.raises(Interrupted, match=f"stopped by SIGTERM at step {at} of at most 14") as caught:
+        stopped.fit(TRAIN, VAL)
+    assert caught.value.exit_code == 128 + signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) is before                # the handler is put back
+    resumed = TinyModel(ctx).fit(TRAIN, VAL)
+    assert resumed.resumed_from_epoch == at                          # not the last evaluation's step
+    uninterrupted = TinyModel(FitContext(PROTOCOL, profile="converge", progress=False, options=options))
+    uninterrupted.fit(TRAIN, VAL)
+    assert same_params(params(resumed), params(uninterrupted))
+    a, b = resumed.training_report(), uninterrupted.training_report()
+    assert [c["val_loss"] for c in a["curve"]] == [c["val_loss"] for c in b["curve"]]
+    assert [c["train_loss"] for c in a["curve"]] == [c["train_loss"] for c in b["curve"]]
+    assert a["stop_reason"] == b["stop_reason"] and a["steps"] == b["steps"]
+
+
+def test_a_second_ctrl_c_stops_at_once_a_repeated_request_does_not():
+    request = StopRequest()
+    request.handle(signal.SIGINT, None)
+    assert request.requested == "SIGINT"
+    request.handle(signal.SIGTERM, None)            # a sweep forwarding the request: still graceful
+    with pytest.raises(KeyboardInterrupt):
+        request.handle(signal.SIGINT, None)
+    request = StopRequest()
+    request.handle(signal.SIGTERM, None)
+    request.handle(signal.SIGINT, None)             # the Ctrl-C that the forwarded SIGTERM overtook
+    assert request.requested == "SIGTERM"
+
+
+def test_graceful_stop_outside_the_main_thread_leaves_the_signals_alone():
+    seen = []
+
+    def body():
+        with graceful_stop() as request:
+            seen.append((request.requested, signal.getsignal(signal.SIGTERM)))
+
+    before = signal.getsignal(signal.SIGTERM)
+    worker = threading.Thread(target=body)
+    worker.start()
+    worker.join()
+    assert seen == [(None, before)]
 
 
 def test_converge_options_are_checked():

@@ -1,0 +1,89 @@
+"""Stopping a long training at a step boundary, with its checkpoint, on SIGINT or SIGTERM.
+
+`graceful_stop()` is a context manager: inside it, the first SIGINT (Ctrl-C) or SIGTERM does not
+stop the process but sets the yielded request; the converge training loop looks at it after
+every step, writes its checkpoint and raises `Interrupted`, so rerunning the same command resumes
+from that very step. A second SIGINT after a first one stops at once (KeyboardInterrupt: at most
+the steps since the last checkpoint are lost); any other repeat only repeats the request.
+
+Sweep workers take their stop requests from the sweep instead of from signals: `ignore_signals`
+(their pool initializer) makes a worker deaf to SIGINT and SIGTERM (a Ctrl-C reaches every process
+of the terminal; a worker dying of it would break the pool and lose the other cells' steps) and
+watches the sweep's shared event; a request then also reads as set when that event is.
+
+Handlers can only be installed in a process's main thread; elsewhere the context installs none.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from contextlib import contextmanager
+
+from benchmark.errors import BenchError
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+TRAINING_STOP = "stopping after this training step and saving a checkpoint"
+_watched: list = []          # events (anything with is_set()) that request a stop in this process
+
+
+class Interrupted(BenchError):
+    """A run stopped on request after saving what it had done; exit code 128 + the signal number."""
+
+    def __init__(self, message: str, signum: int | None = None):
+        super().__init__(message)
+        self.signum = int(signal.SIGINT if signum is None else signum)      # None: not a signal of ours
+        self.exit_code = 128 + self.signum
+
+
+class StopRequest:
+    """What `graceful_stop` yields. `requested`: None, or what asked for the stop."""
+
+    def __init__(self, message: str = TRAINING_STOP):
+        self.message = message
+        self.signum: int | None = None
+        self.interrupts = 0            # SIGINTs received
+
+    @property
+    def requested(self) -> str | None:
+        if self.signum is not None:
+            return signal.Signals(self.signum).name
+        return "the sweep's stop request" if any(event.is_set() for event in _watched) else None
+
+    def handle(self, signum, frame) -> None:
+        self.interrupts += signum == signal.SIGINT
+        if self.interrupts > 1:
+            raise KeyboardInterrupt
+        if self.signum is None:
+            self.signum = signum
+            print(f"bench: {signal.Signals(signum).name} received: {self.message} (Ctrl-C again stops at once)",
+                  file=sys.stderr, flush=True)
+
+
+@contextmanager
+def graceful_stop(message: str = TRAINING_STOP):
+    """A StopRequest set by SIGINT / SIGTERM while the context is open (main thread only);
+    `message` is printed, with the signal's name, when the first one arrives."""
+    request = StopRequest(message)
+    if threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+    previous = {s: signal.signal(s, request.handle) for s in STOP_SIGNALS}
+    try:
+        yield request
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def ignore_signals(event) -> None:
+    """Pool initializer of a sweep worker: ignore SIGINT and SIGTERM, stop when `event` is set."""
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
+    _watched.append(event)
+
+
+def stop_was_requested() -> bool:
+    """Whether a watched event (a sweep's stop request) is set in this process."""
+    return any(event.is_set() for event in _watched)

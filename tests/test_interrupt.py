@@ -1,0 +1,64 @@
+"""Stopping on SIGTERM / Ctrl-C without losing work: a sweep asked to stop mid-training saves its
+running cell's checkpoint at the step under way, starts nothing new, exits with 128 + the signal,
+and rerunning it ends with the result of a run that was never stopped."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from benchmark.cli import main
+from tests.test_sweep import assert_same_results
+
+ROOT = Path(__file__).resolve().parent.parent
+RULE = {"cslstm.hidden_scale": "0.25", "cslstm.max_steps": "60", "cslstm.eval_every": "10",
+        "cslstm.patience": "1000", "cslstm.max_pretrain_steps": "10", "cslstm.max_val_batches": "1"}
+
+
+def sets():
+    return [a for k, v in RULE.items() for a in ("--set", f"{k}={v}")]
+
+
+def sweep_args(data_dir, out):
+    """A converge CS-LSTM cell, then a cv cell (the one a stopped sweep does not start)."""
+    return (["--models", "cslstm,cv", "--datasets", "ngsim", "--data-dir", str(data_dir), "--seeds", "0",
+             "--profile", "converge", "--out", str(out), "--bootstrap", "20", "--no-progress"] + sets())
+
+
+def test_a_stopped_sweep_resumes_to_the_uninterrupted_result(ngsim_dir, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("BENCH_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "sweep"
+    args = [sys.executable, "-m", "benchmark.cli", "sweep"] + sweep_args(ngsim_dir, out)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    driver = subprocess.Popen(args + ["--workers", "1"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 240
+        checkpoints = tmp_path / "cache" / "checkpoints"
+        while not list(checkpoints.glob("cslstm-*/*-train-checkpoint.pt")) and time.monotonic() < deadline:
+            assert driver.poll() is None, driver.communicate()
+            time.sleep(0.05)
+        driver.send_signal(signal.SIGTERM)                  # the driver only: it asks its worker
+        stdout, stderr = driver.communicate(timeout=240)
+    finally:
+        if driver.poll() is None:
+            os.killpg(driver.pid, signal.SIGKILL)
+    assert driver.returncode == 128 + signal.SIGTERM, stderr
+    assert "sweep stopped by SIGTERM: 1 running cell(s) saved a checkpoint and 1 did not start" in stderr
+    (log_file,) = (out / "logs").glob("ngsim__cslstm__*.log")
+    log = log_file.read_text()
+    assert "converge training stopped by the sweep's stop request at step" in log
+    step = int(log.split("stopped by the sweep's stop request at step ")[1].split()[0])
+    assert 0 < step < 60, "the stop was to land mid-training"
+    assert not list(out.glob("*.json"))
+
+    assert main(["sweep"] + sweep_args(ngsim_dir, out) + ["--workers", "1"]) == 0
+    log = log_file.read_text()
+    assert f"converge training resumes from its checkpoint at step {step}" in log
+    capsys.readouterr()
+    monkeypatch.setenv("BENCH_CACHE", str(tmp_path / "cache-serial"))
+    assert main(["run", "--models", "cslstm,cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--profile",
+                 "converge", "--out", str(tmp_path / "serial"), "--bootstrap", "20", "--no-progress"] + sets()) == 0
+    assert_same_results(out, tmp_path / "serial")
