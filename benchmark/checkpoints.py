@@ -45,7 +45,7 @@ class TrainingCheckpoint:
         return cls(path, digest)
 
     def write(self, network, optimizer, scheduler, run, history: list, epochs_done: int,
-              converge_state: dict | None = None) -> None:
+              converge_state: dict | None = None, epoch_progress: dict | None = None) -> None:
         """Store the training state atomically (a kill leaves the previous checkpoint or this one)."""
         if self.path is None:
             return
@@ -58,6 +58,7 @@ class TrainingCheckpoint:
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "converge_state": converge_state,
+            "epoch_progress": epoch_progress,     # an epoch stopped part-way (epoch trainer)
         }
         with atomic_write(self.path) as fh:
             torch.save(blob, fh)
@@ -89,7 +90,8 @@ class TrainingCheckpoint:
 def saved_progress(workdir: Path) -> dict | None:
     """What a fit's checkpoint in `workdir` says of how far it got, without a network to load it
     into: {"step", "phase", "seconds"} (converge profile: optimisation steps, wall seconds of
-    training over every resumption) or {"epochs_done"}; None without a checkpoint, {"unreadable":
+    training over every resumption) or {"epochs_done"} (and "batches_done" of the next epoch when
+    it was stopped part-way); None without a checkpoint, {"unreadable":
     reason} for a file that cannot be read (the run itself then reports it)."""
     found = sorted(Path(workdir).glob(f"*{CHECKPOINT_SUFFIX}")) if Path(workdir).is_dir() else []
     if not found:
@@ -101,4 +103,9 @@ def saved_progress(workdir: Path) -> dict | None:
     state = blob.get("converge_state") if isinstance(blob, dict) else None
     if state:
         return {"step": int(state["step"]), "phase": state["phase"], "seconds": float(state["seconds"])}
-    return {"epochs_done": int(blob.get("epochs_done", 0))} if isinstance(blob, dict) else None
+    if not isinstance(blob, dict):
+        return None
+    progress = {"epochs_done": int(blob.get("epochs_done", 0))}
+    if blob.get("epoch_progress"):
+        progress["batches_done"] = int(blob["epoch_progress"]["batches_done"])
+    return progress

@@ -374,6 +374,8 @@ def resume_state(p: Plan) -> str:
     if "step" in r:
         cap = f" of at most {p.step_cap:,}" if p.step_cap else ""
         return f", {where} step {r['step']:,}{cap} ({r['phase']} phase, {fmt_seconds(r['seconds'])} trained)"
+    if r.get("batches_done"):
+        return f", {where} batch {r['batches_done']:,} of epoch {r['epochs_done'] + 1}"
     return f", {where} the end of epoch {r['epochs_done']}"
 
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from itertools import islice
 from typing import ClassVar
 
@@ -35,6 +35,7 @@ from benchmark import converge
 from benchmark.checkpoints import TrainingCheckpoint, cpu_copy
 from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet, random_fraction
 from benchmark.errors import BenchError
+from benchmark.interrupt import Interrupted, graceful_stop
 from benchmark.options import Option, option_for_default
 from benchmark.prefetch import prefetch
 
@@ -361,9 +362,15 @@ class TorchPredictor(Predictor):
         if self.context.profile == "converge":
             return self._fit_converge(hp, train, val, optimizer, scheduler, run, checkpoint)
         start = self._resume(checkpoint, optimizer, scheduler, run)
-        for epoch in range(start, hp["epochs"]):
-            self._run_epoch(epoch, hp, train, val, optimizer, scheduler, run)
-            checkpoint.write(self.network, optimizer, scheduler, run, self.history, epoch + 1)
+        partial = self._resumed_epoch_progress
+        with graceful_stop() as stop:
+            for epoch in range(start, hp["epochs"]):
+                progress = EpochProgress(**partial) if partial and partial["epoch"] == epoch else EpochProgress(epoch)
+                partial = None
+                self._run_epoch(progress, hp, train, val, optimizer, scheduler, run, checkpoint, stop)
+                checkpoint.write(self.network, optimizer, scheduler, run, self.history, epoch + 1)
+                if stop.requested and epoch + 1 < hp["epochs"]:
+                    raise self._interrupted(stop, f"after epoch {epoch + 1} of {hp['epochs']}")
         self.network.load_state_dict(run.best_network)
         self.best_epoch = run.best_epoch
         self._report = {"profile": self.context.profile, "stop_reason": "fixed schedule",
@@ -394,10 +401,12 @@ class TorchPredictor(Predictor):
     def progress_bar(self, **kwargs):
         return tqdm(disable=not self.context.progress, leave=False, **kwargs)
 
-    def _run_epoch(self, epoch, hp, train, val, optimizer, scheduler, run) -> None:
+    def _run_epoch(self, progress: EpochProgress, hp, train, val, optimizer, scheduler, run, checkpoint,
+                   stop) -> None:
+        epoch = progress.epoch
         phase = "mse" if epoch < hp["pretrain_epochs"] else "nll"
-        started = time.perf_counter()
-        train_loss = self._train_epoch(epoch, phase, hp, train, optimizer, scheduler)
+        started = time.perf_counter() - progress.seconds
+        train_loss = self._train_epoch(progress, phase, hp, train, optimizer, scheduler, run, checkpoint, stop)
         val_loss = self.evaluate_loss(val, phase, hp["batch_size"], hp["max_val_batches"])
         if phase != run.best_phase or val_loss < run.best_loss:
             run.best_loss, run.best_phase, run.best_epoch = val_loss, phase, epoch + 1
@@ -407,25 +416,45 @@ class TorchPredictor(Predictor):
             "steps": _batch_count(len(train), hp["batch_size"], hp["max_train_batches"]),
             "lr": optimizer.param_groups[0]["lr"], "seconds": time.perf_counter() - started})
 
-    def _train_epoch(self, epoch, phase, hp, train, optimizer, scheduler) -> float:
-        """One pass over (at most max_train_batches of) the shuffled training set; mean loss."""
+    def _train_epoch(self, progress: EpochProgress, phase, hp, train, optimizer, scheduler, run, checkpoint,
+                     stop) -> float:
+        """One pass over (at most max_train_batches of) the shuffled training set, from batch
+        `progress.batches_done` on; mean loss. When `stop` is requested before the last batch, the
+        checkpoint is written part-way (`progress`) and Interrupted raised."""
         self.network.train()
-        rng = np.random.default_rng([self.context.seed, epoch])
-        n_batches = _batch_count(len(train), hp["batch_size"], hp["max_train_batches"])
-        batches = prefetch(islice(train.batches(hp["batch_size"], shuffle=True, rng=rng), n_batches),
-                           TensorBatch.from_batch, self.device)    # gathered ahead in a background thread
-        bar = tqdm(total=n_batches, desc=f"{self.name} epoch {epoch + 1}/{hp['epochs']} {phase}",
+        epoch, first = progress.epoch, progress.batches_done
+        order = np.random.default_rng([self.context.seed, epoch]).permutation(np.arange(len(train)))
+        size = hp["batch_size"]
+        n_batches = _batch_count(len(train), size, hp["max_train_batches"])
+        batches = iter(prefetch((train.gather(order[b * size:(b + 1) * size]) for b in range(first, n_batches)),
+                                TensorBatch.from_batch, self.device))    # gathered ahead in a background thread
+        bar = tqdm(total=n_batches, initial=first, desc=f"{self.name} epoch {epoch + 1}/{hp['epochs']} {phase}",
                    disable=not self.context.progress, leave=False, unit="batch")
-        total, count = 0.0, 0
-        for i, batch in enumerate(batches):
-            loss = self.train_step(batch, optimizer, phase, hp["grad_clip"])
-            if scheduler is not None:
-                scheduler.step(epoch + (i + 1) / n_batches)
-            total, count = total + loss * len(batch), count + len(batch)
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss:.4g}")
+        started = time.perf_counter()
+        try:
+            for i, batch in enumerate(batches, start=first):
+                loss = self.train_step(batch, optimizer, phase, hp["grad_clip"])
+                if scheduler is not None:
+                    scheduler.step(epoch + (i + 1) / n_batches)
+                progress.loss_sum, progress.count = progress.loss_sum + loss * len(batch), progress.count + len(batch)
+                progress.batches_done = i + 1
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss:.4g}")
+                if stop.requested and i + 1 < n_batches:
+                    progress.seconds += time.perf_counter() - started
+                    checkpoint.write(self.network, optimizer, scheduler, run, self.history, epoch,
+                                     epoch_progress=asdict(progress))
+                    bar.close()
+                    raise self._interrupted(stop, f"at batch {i + 1:,} of {n_batches:,} of epoch {epoch + 1}")
+        finally:
+            batches.close()
         bar.close()
-        return total / count
+        progress.seconds += time.perf_counter() - started
+        return progress.loss_sum / progress.count
+
+    def _interrupted(self, stop, where: str) -> Interrupted:
+        return Interrupted(f"{self.name}: training stopped by {stop.requested} {where}; its checkpoint is saved: "
+                           "run the same command again to resume from there", stop.signum)
 
     def train_step(self, inputs: TensorBatch, optimizer, phase: str, grad_clip: float | None) -> float:
         """One optimisation step on one batch of tensors, the network in training mode (a validation
@@ -466,12 +495,14 @@ class TorchPredictor(Predictor):
     def _resume(self, checkpoint: TrainingCheckpoint, optimizer, scheduler, run) -> int:
         """Restore a checkpoint if one exists; returns the number of epochs already done."""
         self.history, self.resumed_from_epoch, self._resumed_converge_state = [], 0, None
+        self._resumed_epoch_progress = None
         blob = checkpoint.restore(self.network, optimizer, scheduler, run)
         if blob is None:
             return 0
         self.history = list(blob["history"])
         self.resumed_from_epoch = blob["epochs_done"]
         self._resumed_converge_state = blob.get("converge_state")
+        self._resumed_epoch_progress = blob.get("epoch_progress")
         return blob["epochs_done"]
 
     def _resume_converge(self, checkpoint: TrainingCheckpoint, optimizer, scheduler, run):
@@ -508,6 +539,17 @@ class TorchPredictor(Predictor):
         self.network = self.build_network().to(self.device)
         self.network.load_state_dict(state["network"])
         self.best_epoch, self.history = state["best_epoch"], list(state["history"])
+
+
+@dataclass
+class EpochProgress:
+    """How far an epoch of the epoch trainer got (checkpointed when it is stopped part-way)."""
+
+    epoch: int
+    batches_done: int = 0
+    loss_sum: float = 0.0         # sample-weighted training loss so far
+    count: int = 0                # samples trained on so far
+    seconds: float = 0.0          # wall seconds of this epoch so far, over every resumption
 
 
 @dataclass

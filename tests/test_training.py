@@ -19,8 +19,10 @@ from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 from torch import nn
 
+from benchmark.checkpoints import saved_progress
 from benchmark.contracts import FitContext, Prediction
 from benchmark.errors import BenchError
+from benchmark.interrupt import Interrupted
 from benchmark.protocol import Protocol
 from benchmark.testing import synthetic_split
 from benchmark.training import (
@@ -322,6 +324,39 @@ def test_resume_after_sigkill_ends_equal_to_an_uninterrupted_run(tmp_path, one_t
     assert same_params(params(resumed), params(uninterrupted))
     assert resumed.best_epoch == uninterrupted.best_epoch
     assert [h["val_loss"] for h in resumed.history] == [h["val_loss"] for h in uninterrupted.history]
+
+
+class SignalledAt(TinyModel):
+    """Sends its own process SIGINT during training step `at` (a user's Ctrl-C)."""
+
+    at = 7
+
+    def train_step(self, inputs, optimizer, phase, grad_clip):
+        self.steps_taken = getattr(self, "steps_taken", 0) + 1
+        if self.steps_taken == self.at:
+            # without a handler the signal would stop the test run instead of failing the test
+            assert signal.getsignal(signal.SIGINT) is not signal.default_int_handler, "no stop handler"
+            os.kill(os.getpid(), signal.SIGINT)
+        return super().train_step(inputs, optimizer, phase, grad_clip)
+
+
+@pytest.mark.parametrize("at, where", [(7, "at batch 3 of 4 of epoch 2"), (8, "after epoch 2 of 5")])
+def test_ctrl_c_stops_an_epoch_part_way_and_resuming_loses_nothing(tmp_path, at, where):
+    ctx = FitContext(PROTOCOL, workdir=tmp_path, progress=False, options=dict(RESUME_OPTIONS))
+    stopped = type("Stopped", (SignalledAt,), {"at": at})(ctx)
+    with pytest.raises(Interrupted, match=f"stopped by SIGINT {where}") as caught:
+        stopped.fit(TRAIN, VAL)
+    assert caught.value.exit_code == 130
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler       # put back
+    saved = torch.load(tmp_path / "tiny-train-checkpoint.pt", weights_only=True)
+    assert (saved["epochs_done"], (saved["epoch_progress"] or {}).get("batches_done")) == \
+        ((1, 3) if at == 7 else (2, None))
+    assert saved_progress(tmp_path) == ({"epochs_done": 1, "batches_done": 3} if at == 7 else {"epochs_done": 2})
+    resumed = tiny(workdir=tmp_path, **RESUME_OPTIONS).fit(TRAIN, VAL)
+    uninterrupted = tiny(**RESUME_OPTIONS).fit(TRAIN, VAL)
+    assert same_params(params(resumed), params(uninterrupted))
+    for key in ("epoch", "train_loss", "val_loss", "lr", "steps"):
+        assert [h[key] for h in resumed.history] == [h[key] for h in uninterrupted.history], key
 
 
 def test_finished_checkpoint_is_reused_and_a_foreign_one_refused(tmp_path):
