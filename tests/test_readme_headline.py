@@ -1,0 +1,59 @@
+"""The README's headline table says what the committed converge leaderboard says: every RMSE cell
+(mean and interval) and the 5 s NLL of each measured row, and no measured model left out.
+
+The leaderboard itself is re-rendered from the committed results by test_committed_leaderboards,
+so a number typed into the README by hand cannot drift from what the code produces."""
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+LEADERBOARD = ROOT / "leaderboards" / "sim-us101__deo2018__converge.md"
+HEADLINE_START = "**The headline, `converge` on sim-us101"
+
+
+def cells(line: str) -> list[str]:
+    return [c.strip().replace("**", "") for c in line.strip().strip("|").split("|")]
+
+
+def leaderboard_rows(section: str) -> dict[str, list[str]]:
+    """model -> its horizon cells in the first table under `### <section>` of the leaderboard."""
+    text = LEADERBOARD.read_text()
+    table = text[text.index(f"### {section}"):].split("\n\n")[2]
+    rows = {}
+    for line in table.splitlines()[2:]:
+        name, _seeds, *values = cells(line)
+        if name.startswith("N (") or "reported" in name:
+            continue
+        rows[name] = values
+    return rows
+
+
+def readme_rows() -> dict[str, list[str]]:
+    """model -> [1 s, ..., 5 s, NLL 5 s] cells of the README's headline table (measured rows)."""
+    text = (ROOT / "README.md").read_text()
+    block = text[text.index(HEADLINE_START):]
+    table = next(part for part in block.split("\n\n") if part.startswith("| model | runs |"))
+    rows = {}
+    for line in table.splitlines()[2:]:
+        name, _runs, *values = cells(line)
+        if all(values):
+            rows[name.strip("`")] = values
+    return rows
+
+
+def test_readme_headline_rows_are_the_leaderboards_numbers():
+    rmse, nll = leaderboard_rows("RMSE per horizon (overall)"), leaderboard_rows("NLL per horizon (overall)")
+    readme = readme_rows()
+    assert set(readme) == set(rmse), "the README's headline rows and the leaderboard's models differ"
+    for model, values in readme.items():
+        assert values[:5] == rmse[model], model
+        assert values[5] == nll[model][4], model
+
+
+def test_readme_headline_interval_cells_are_parsed_as_numbers():
+    # the comparison above is of text; make sure it compares numbers with intervals, not empty cells
+    pattern = re.compile(r"^-?\d+\.\d\d \[-?\d+\.\d\d, -?\d+\.\d\d\]$")
+    rows = readme_rows()
+    assert len(rows) >= 6
+    assert all(pattern.match(v) for values in rows.values() for v in values[:5])
