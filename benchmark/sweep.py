@@ -650,9 +650,10 @@ def run_local(sweep: Sweep, todo: list[Plan]) -> list[dict]:
                 for future in finished:
                     p = running.pop(future)
                     outcomes.append(_record(track, p, _outcome(future), log_path(sweep, p)))
-    except BaseException:
-        for worker in multiprocessing.active_children():
-            worker.kill()
+    except BaseException as exc:
+        if isinstance(exc, KeyboardInterrupt):          # a second Ctrl-C: stop at once
+            for worker in multiprocessing.active_children():
+                worker.kill()
         pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown()
