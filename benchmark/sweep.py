@@ -336,6 +336,26 @@ def add_estimates(plans: list[Plan], previous: list[dict]):
             p.estimate_s = left + (scoring or 0.0)
             p.estimate_from = (f"{fmt_seconds(left)} of training at most, at its {per_step:.2f} s/step so far, "
                                + ("+ scoring as before" if scoring is not None else "scoring not counted"))
+    _estimate_from_siblings(plans)
+
+
+def _estimate_from_siblings(plans: list[Plan]) -> None:
+    """A converge cell with nothing to go on (no previous result, no checkpoint of its own) is
+    estimated at the rate of the checkpoints of its model's other cells on the same dataset (other
+    seeds, usually): the cap's steps at their median seconds per step, an upper bound."""
+    rates: dict = {}
+    for p in plans:
+        r = p.resume or {}
+        if p.step_cap and r.get("step") and r.get("seconds"):
+            rates.setdefault((p.cell.model, p.cell.dataset, p.cell.profile), []).append(r["seconds"] / r["step"])
+    for p in plans:
+        sibling = rates.get((p.cell.model, p.cell.dataset, p.cell.profile))
+        if p.done is False and p.estimate_s is None and p.step_cap and not p.resume and sibling:
+            per_step = median(sibling)
+            p.estimate_s = p.step_cap * per_step
+            p.estimate_from = (f"{fmt_seconds(p.estimate_s)} of training at most, at the {per_step:.2f} s/step of "
+                               f"{len(sibling)} other cell{'s' if len(sibling) > 1 else ''} of {p.cell.model} so far, "
+                               "scoring not counted")
 
 
 def previous_results(*dirs) -> list[dict]:

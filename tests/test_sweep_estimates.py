@@ -69,6 +69,16 @@ def test_estimates_from_checkpoints_and_previous_runs():
     assert "for the 3 with an estimate" in listing
 
 
+def test_a_seed_without_a_checkpoint_is_estimated_from_its_siblings_checkpoints():
+    first = plan("bat", 0, resume={"step": 4500, "phase": "nll", "seconds": 6120.0}, cap=20000)
+    second = plan("bat", 1, resume={"step": 1000, "phase": "nll", "seconds": 1500.0}, cap=20000)
+    waiting, other_model = plan("bat", 2, cap=20000), plan("cslstm-m", 0, cap=20000)
+    add_estimates([first, second, waiting, other_model], [])
+    assert waiting.estimate_s == pytest.approx(20000 * 1.5)          # median_high of 1.36 and 1.5 s/step
+    assert "at the 1.50 s/step of 2 other cells of bat so far, scoring not counted" in waiting.estimate_from
+    assert other_model.estimate_s is None                             # no cell of its own model to go on
+
+
 def test_unchecked_results_are_counted_apart():
     unchecked = Plan(Cell("cv", "sim-us101", profile="converge"), None, Path("cv.json"), None)
     listing = describe([unchecked, plan("cslstm", 0)], workers=1)
