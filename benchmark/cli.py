@@ -145,7 +145,8 @@ def cmd_leaderboard(args):
     if not results:
         raise no_results(runs)
     references = folder_references(Path(args.out)) if args.reference is None else {}
-    for path in write_leaderboards(results, Path(args.out), reference=args.reference, n_boot=args.bootstrap,
+    asked = None if args.reference is None else [m.strip() for m in args.reference.split(",") if m.strip()]
+    for path in write_leaderboards(results, Path(args.out), reference=asked, n_boot=args.bootstrap,
                                    references=references):
         print(path)
 
@@ -376,8 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--runs", default="leaderboards/runs",
                     help="stored results (default: the committed ones, re-rendered in place)")
     lb.add_argument("--out", default="leaderboards")
-    lb.add_argument("--reference", metavar="MODEL",
-                    help="add a paired comparison of every model against MODEL, per horizon (default: per "
+    lb.add_argument("--reference", metavar="MODEL[,MODEL]",
+                    help="add a paired comparison of every model against each MODEL, per horizon (default: per "
                     "profile from OUT/leaderboards.toml's [reference] table, if there is one)")
     lb.add_argument("--bootstrap", type=int, default=1000,
                     help="bootstrap draws for intervals over seeds and for paired comparisons")

@@ -168,18 +168,19 @@ def table_block(title: str, caption_text: str, headers, rows, fmt: str, tablefmt
     return f"### {title}\n\n{caption_text}\n\n{table}\n"
 
 
-def render_group(results: list[dict], fmt: str, reference: str | None = None, n_boot: int = 1000) -> str:
+def render_group(results: list[dict], fmt: str, reference: str | list[str] | None = None, n_boot: int = 1000) -> str:
     """The overall RMSE, maneuver-subset RMSE and NLL tables of one group, in `fmt`.
 
     A group that holds several seeds of one configuration is rendered seed-aware (means over
-    seeds, two-level bootstrap intervals); with `reference`, a paired-difference table follows.
+    seeds, two-level bootstrap intervals); with `reference` (a model label, or a list of them), a
+    paired-difference table against each follows, in that order.
     """
     if any(len(c) > 1 for c in seed_cells(results).values()):
         text = render_seeded_group(results, fmt, n_boot)
     else:
         text = render_single_seed_group(results, fmt)
-    if reference is not None:
-        text += "\n" + render_paired(results, fmt, reference, n_boot)
+    for ref in [reference] if isinstance(reference, str) else (reference or []):
+        text += "\n" + render_paired(results, fmt, ref, n_boot)
     return text
 
 
@@ -241,8 +242,9 @@ SETTINGS_FILE = "leaderboards.toml"
 
 
 def folder_references(out_dir: Path) -> dict:
-    """{profile: reference model} from the tables folder's SETTINGS_FILE (its [reference] table), so
-    that re-rendering a folder in place reproduces its paired comparisons; {} without the file."""
+    """{profile: [reference models]} from the tables folder's SETTINGS_FILE (its [reference] table:
+    a model label or a list of them per profile), so that re-rendering a folder in place reproduces
+    its paired comparisons; {} without the file."""
     import tomllib
 
     path = Path(out_dir) / SETTINGS_FILE
@@ -252,27 +254,35 @@ def folder_references(out_dir: Path) -> dict:
         table = tomllib.loads(path.read_text()).get("reference", {})
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise BenchError(f"{path}: not valid TOML ({one_line(exc)})") from None
-    if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
-        raise BenchError(f"{path}: [reference] must map profile names to model labels, e.g. converge = \"bat\"")
-    return dict(table)
+    def labels(value):
+        value = [value] if isinstance(value, str) else value
+        return value if isinstance(value, list) and value and all(isinstance(v, str) for v in value) else None
+
+    if not isinstance(table, dict) or not all(labels(v) for v in table.values()):
+        raise BenchError(f"{path}: [reference] must map profile names to a model label or a list of them, e.g. "
+                         "converge = [\"bat\", \"cslstm\"]")
+    return {profile: labels(value) for profile, value in table.items()}
 
 
-def write_leaderboards(results: list[dict], out_dir: Path, reference: str | None = None,
+def write_leaderboards(results: list[dict], out_dir: Path, reference: str | list[str] | None = None,
                        n_boot: int = 1000, references: dict | None = None) -> list[Path]:
     """Write <dataset>__<protocol>__<profile>.md and .tex per group; return the paths.
 
-    With `reference`, groups that hold that model get a paired comparison against it; without it,
-    `references` ({profile: model}, see `folder_references`) names one per profile."""
+    With `reference` (a model label or a list), groups that hold such a model get a paired
+    comparison against it; without it, `references` ({profile: [models]}, see
+    `folder_references`) names them per profile. A group lacking a reference skips its table."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     groups = group_results(results)
-    if reference is not None and not any(_is_reference(r, reference) for g in groups.values() for r in g):
-        found = sorted({label(r) for r in results})
-        raise BenchError(f"--reference {reference}: no stored result of that model; models: {', '.join(found)}")
+    asked = [reference] if isinstance(reference, str) else reference
+    for wanted in asked or []:
+        if not any(_is_reference(r, wanted) for g in groups.values() for r in g):
+            found = sorted({label(r) for r in results})
+            raise BenchError(f"--reference {wanted}: no stored result of that model; models: {', '.join(found)}")
     written = []
     for key, group in groups.items():
-        wanted = reference if reference is not None else (references or {}).get(key[2])
-        ref = wanted if wanted is not None and any(_is_reference(r, wanted) for r in group) else None
+        wanted = asked if asked is not None else (references or {}).get(key[2], [])
+        ref = [w for w in wanted if any(_is_reference(r, w) for r in group)]
         for fmt in ("md", "tex"):
             path = out_dir / f"{group_basename(key)}.{fmt}"
             text = render_group(group, fmt, reference=ref, n_boot=n_boot)

@@ -144,6 +144,10 @@ def test_leaderboard_cli_reference(tmp_path, capsys):
     capsys.readouterr()
     assert main(["leaderboard", "--runs", str(runs), "--out", str(tmp_path / "b"), "--reference", "nope"]) == 2
     assert "--reference nope: no stored result of that model" in capsys.readouterr().err
+    assert main(["leaderboard", "--runs", str(runs), "--out", str(tmp_path / "c"), "--reference", "bat,cv",
+                 "--bootstrap", "50"]) == 0
+    md = (tmp_path / "c" / "toy__deo2018__quick.md").read_text()
+    assert "RMSE difference to bat per horizon" in md and "RMSE difference to cv per horizon" in md
 
 
 def test_the_folders_settings_file_names_the_reference_per_profile(tmp_path, capsys):
@@ -163,10 +167,18 @@ def test_the_folders_settings_file_names_the_reference_per_profile(tmp_path, cap
     (out / "leaderboards.toml").write_text('[reference]\nconverge = "bat"\n')
     assert main(args) == 0
     assert "RMSE difference to" not in (out / "toy__deo2018__quick.md").read_text()
-    (out / "leaderboards.toml").write_text('[reference]\nquick = 3\n')
-    capsys.readouterr()
-    assert main(args) == 2
-    assert "leaderboards.toml: [reference] must map profile names to model labels" in capsys.readouterr().err
+    # a list: one paired table per reference the group holds, in the listed order
+    (out / "leaderboards.toml").write_text('[reference]\nquick = ["cv", "absent", "bat"]\n')
+    assert main(args) == 0
+    md = (out / "toy__deo2018__quick.md").read_text()
+    assert md.index("RMSE difference to cv per horizon (overall)") < md.index("RMSE difference to bat per horizon")
+    assert "RMSE difference to absent" not in md
+    for bad in ("quick = 3", "quick = []", 'quick = ["bat", 3]'):
+        (out / "leaderboards.toml").write_text(f"[reference]\n{bad}\n")
+        capsys.readouterr()
+        assert main(args) == 2
+        assert "leaderboards.toml: [reference] must map profile names to a model label or a list of them" \
+            in capsys.readouterr().err
 
 
 def test_runner_per_vehicle_sums_add_up_to_the_split_sums(ngsim_dir, tmp_path):
