@@ -1,5 +1,6 @@
-"""The README's headline table says what the committed converge leaderboard says: every RMSE cell
-(mean and interval) and the 5 s NLL of each measured row, and no measured model left out.
+"""The README's headline tables say what the committed converge leaderboard says: every RMSE cell
+(mean and interval) and the 5 s NLL of each measured row, no measured model left out, and every
+cell of its paired-difference table against CS-LSTM.
 
 The leaderboard itself is re-rendered from the committed results by test_committed_leaderboards,
 so a number typed into the README by hand cannot drift from what the code produces."""
@@ -29,11 +30,12 @@ def leaderboard_rows(section: str) -> dict[str, list[str]]:
     return rows
 
 
-def readme_rows() -> dict[str, list[str]]:
-    """model -> [1 s, ..., 5 s, NLL 5 s] cells of the README's headline table (measured rows)."""
+def readme_rows(which: int = 0) -> dict[str, list[str]]:
+    """model -> its cells in the README's headline table number `which` (0: RMSE and NLL 5 s, 1: the
+    paired differences), measured rows only."""
     text = (ROOT / "README.md").read_text()
     block = text[text.index(HEADLINE_START):]
-    table = next(part for part in block.split("\n\n") if part.startswith("| model | runs |"))
+    table = [part for part in block.split("\n\n") if part.startswith("| model | runs |")][which]
     rows = {}
     for line in table.splitlines()[2:]:
         name, _runs, *values = cells(line)
@@ -49,6 +51,14 @@ def test_readme_headline_rows_are_the_leaderboards_numbers():
     for model, values in readme.items():
         assert values[:5] == rmse[model], model
         assert values[5] == nll[model][4], model
+
+
+def test_readme_paired_table_is_the_leaderboards_paired_block():
+    paired = leaderboard_rows("RMSE difference to cslstm per horizon (overall)")
+    readme = readme_rows(1)
+    assert set(readme) == set(paired) - {"cslstm (reference)"}
+    for model, values in readme.items():
+        assert values == paired[model], model
 
 
 def test_readme_headline_interval_cells_are_parsed_as_numbers():
