@@ -143,8 +143,9 @@ class SignalledAt(TinyModel):
     def train_step(self, inputs, optimizer, phase, grad_clip):
         self.steps_taken = getattr(self, "steps_taken", 0) + 1
         if self.steps_taken == self.at:
-            # without a handler the signal would end the test process instead of failing the test
-            assert signal.getsignal(self.signum) not in (signal.SIG_DFL, signal.SIG_IGN), "no stop handler"
+            # without a stop handler the signal would end the test process instead of failing the test
+            handler = signal.getsignal(self.signum)
+            assert type(getattr(handler, "__self__", None)).__name__ == "StopRequest", "no stop handler"
             os.kill(os.getpid(), self.signum)
         return super().train_step(inputs, optimizer, phase, grad_clip)
 

@@ -334,8 +334,9 @@ class SignalledAt(TinyModel):
     def train_step(self, inputs, optimizer, phase, grad_clip):
         self.steps_taken = getattr(self, "steps_taken", 0) + 1
         if self.steps_taken == self.at:
-            # without a handler the signal would stop the test run instead of failing the test
-            assert signal.getsignal(signal.SIGINT) is not signal.default_int_handler, "no stop handler"
+            # without a stop handler the signal would stop the test run instead of failing the test
+            handler = signal.getsignal(signal.SIGINT)
+            assert type(getattr(handler, "__self__", None)).__name__ == "StopRequest", "no stop handler"
             os.kill(os.getpid(), signal.SIGINT)
         return super().train_step(inputs, optimizer, phase, grad_clip)
 
@@ -344,10 +345,11 @@ class SignalledAt(TinyModel):
 def test_ctrl_c_stops_an_epoch_part_way_and_resuming_loses_nothing(tmp_path, at, where):
     ctx = FitContext(PROTOCOL, workdir=tmp_path, progress=False, options=dict(RESUME_OPTIONS))
     stopped = type("Stopped", (SignalledAt,), {"at": at})(ctx)
+    before = signal.getsignal(signal.SIGINT)
     with pytest.raises(Interrupted, match=f"stopped by SIGINT {where}") as caught:
         stopped.fit(TRAIN, VAL)
     assert caught.value.exit_code == 130
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler       # put back
+    assert signal.getsignal(signal.SIGINT) is before                           # put back
     saved = torch.load(tmp_path / "tiny-train-checkpoint.pt", weights_only=True)
     assert (saved["epochs_done"], (saved["epoch_progress"] or {}).get("batches_done")) == \
         ((1, 3) if at == 7 else (2, None))
