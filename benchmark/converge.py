@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from benchmark.interrupt import Interrupted, graceful_stop
+from benchmark.interrupt import graceful_stop
 from benchmark.prefetch import prefetch
 
 CONVERGE_RULE: dict = {
@@ -186,9 +186,9 @@ def _train_until_stopped(predictor, train, val, hp, optimizer, scheduler, run, c
                     state.seconds += time.perf_counter() - started
                     checkpoint(state)
                     bar.close()
-                    raise Interrupted(f"{predictor.name}: converge training stopped by {stop.requested} at step "
-                                      f"{state.step:,} of at most {hp['max_steps']:,}; its checkpoint is saved: "
-                                      "run the same command again to resume from that step", stop.signum)
+                    raise stop.stopped(f"{predictor.name}: converge training stopped by {{by}} at step "
+                                       f"{state.step:,} of at most {hp['max_steps']:,}; its checkpoint is saved: "
+                                       "run the same command again to resume from that step")
         finally:
             batches.close()
         state.seconds += time.perf_counter() - started

@@ -38,27 +38,52 @@ class Interrupted(BenchError):
 
 
 class StopRequest:
-    """What `graceful_stop` yields. `requested`: None, or what asked for the stop."""
+    """What `graceful_stop` yields. `requested`: None, or what asked for the stop.
+
+    The signal received is kept for the process (`_pending`), not for the context: a request
+    that arrives as a training ends (its last epoch, its final evaluation) is still pending when
+    the runner looks again (`raise_if_stop_requested`), until `stopped` turns it into the
+    Interrupted that ends the run."""
 
     def __init__(self, message: str = TRAINING_STOP):
         self.message = message
-        self.signum: int | None = None
-        self.interrupts = 0            # SIGINTs received
+
+    @property
+    def signum(self) -> int | None:
+        return _pending["signum"]
 
     @property
     def requested(self) -> str | None:
-        if self.signum is not None:
-            return signal.Signals(self.signum).name
+        if _pending["signum"] is not None:
+            return signal.Signals(_pending["signum"]).name
         return "the sweep's stop request" if any(event.is_set() for event in _watched) else None
 
     def handle(self, signum, frame) -> None:
-        self.interrupts += signum == signal.SIGINT
-        if self.interrupts > 1:
+        _pending["interrupts"] += signum == signal.SIGINT
+        if _pending["interrupts"] > 1:
             raise KeyboardInterrupt
-        if self.signum is None:
-            self.signum = signum
+        if _pending["signum"] is None:
+            _pending["signum"] = signum
             print(f"bench: {signal.Signals(signum).name} received: {self.message} (Ctrl-C again stops at once)",
                   file=sys.stderr, flush=True)
+
+    def stopped(self, message: str) -> Interrupted:
+        """The Interrupted that answers this request (`message` says what was saved); the request
+        is consumed, so the process may train again."""
+        exc = Interrupted(message.format(by=self.requested), _pending["signum"])
+        _pending.update(signum=None, interrupts=0)
+        return exc
+
+
+_pending = {"signum": None, "interrupts": 0}      # the stop signal received in this process, if any
+
+
+def raise_if_signalled(message: str) -> None:
+    """Interrupted (see StopRequest.stopped) if a stop signal is pending in this process; `message`
+    may hold "{by}". A sweep's request is not looked at: a sweep cell that is past its training
+    finishes, as its worker promises."""
+    if _pending["signum"] is not None:
+        raise StopRequest().stopped(message)
 
 
 @contextmanager

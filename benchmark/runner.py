@@ -22,6 +22,7 @@ from benchmark.cache import cache_root, load_or_build, load_or_build_row_feature
 from benchmark.contracts import FitContext, random_fraction
 from benchmark.errors import BadInput, BenchError
 from benchmark.files import exclusive
+from benchmark.interrupt import raise_if_signalled
 from benchmark.predictions import PredictionWriter, preds_dir
 from benchmark.protocol import canonical_field, with_overrides
 from benchmark.results import (
@@ -369,6 +370,10 @@ def _run_model(cfg, name, prep: Prepared, key, path) -> dict:
     cls = registry.model(name)
     protocol, options = prep.protocol, prep.model_options[name]
     predictor, train_splits, splits, train, train_seconds = fitted_model(cfg, name, prep)
+    # a stop asked for as the training ended (its last step or evaluation) ends the run here: the
+    # finished training is in its checkpoint, and a rerun scores it
+    raise_if_signalled(f"{name}: stopped by {{by}} as its training finished; the training is saved: run the "
+                            "same command again to score it")
     writer = PredictionWriter(preds_dir(path), len(splits["test"]))
     try:
         scores, eval_seconds = evaluate(predictor, splits["test"], protocol, cfg.progress, writer)

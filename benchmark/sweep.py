@@ -679,9 +679,9 @@ def run_local(sweep: Sweep, todo: list[Plan]) -> list[dict]:
     pool.shutdown()
     if stop.requested:
         stopped = sum(o["status"] == "interrupted" for o in outcomes)
-        raise Interrupted(f"sweep stopped by {stop.requested}: {stopped} running cell(s) saved a checkpoint and "
-                          f"{len(waiting)} did not start; results finished so far are written; rerun the sweep to "
-                          "resume", stop.signum)
+        raise stop.stopped(f"sweep stopped by {{by}}: {stopped} running cell(s) saved a checkpoint and "
+                           f"{len(waiting)} did not start; results finished so far are written; rerun the sweep to "
+                           "resume")
     return outcomes
 
 

@@ -453,8 +453,8 @@ class TorchPredictor(Predictor):
         return progress.loss_sum / progress.count
 
     def _interrupted(self, stop, where: str) -> Interrupted:
-        return Interrupted(f"{self.name}: training stopped by {stop.requested} {where}; its checkpoint is saved: "
-                           "run the same command again to resume from there", stop.signum)
+        return stop.stopped(f"{self.name}: training stopped by {{by}} {where}; its checkpoint is saved: "
+                            "run the same command again to resume from there")
 
     def train_step(self, inputs: TensorBatch, optimizer, phase: str, grad_clip: float | None) -> float:
         """One optimisation step on one batch of tensors, the network in training mode (a validation

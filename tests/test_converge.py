@@ -175,14 +175,17 @@ def test_a_signal_stops_at_the_step_under_way_and_resuming_loses_nothing(tmp_pat
 def test_a_second_ctrl_c_stops_at_once_a_repeated_request_does_not():
     request = StopRequest()
     request.handle(signal.SIGINT, None)
-    assert request.requested == "SIGINT"
+    assert request.requested == "SIGINT" and StopRequest().requested == "SIGINT"     # one per process
     request.handle(signal.SIGTERM, None)            # a sweep forwarding the request: still graceful
     with pytest.raises(KeyboardInterrupt):
         request.handle(signal.SIGINT, None)
-    request = StopRequest()
+    stopped = request.stopped("stopped by {by}")
+    assert str(stopped) == "stopped by SIGINT" and stopped.exit_code == 130
+    assert request.requested is None                # consumed: the process may train again
     request.handle(signal.SIGTERM, None)
     request.handle(signal.SIGINT, None)             # the Ctrl-C that the forwarded SIGTERM overtook
     assert request.requested == "SIGTERM"
+    assert request.stopped("{by}").exit_code == 143 and request.requested is None
 
 
 def test_graceful_stop_outside_the_main_thread_leaves_the_signals_alone():

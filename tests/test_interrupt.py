@@ -62,3 +62,34 @@ def test_a_stopped_sweep_resumes_to_the_uninterrupted_result(ngsim_dir, tmp_path
     assert main(["run", "--models", "cslstm,cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--profile",
                  "converge", "--out", str(tmp_path / "serial"), "--bootstrap", "20", "--no-progress"] + sets()) == 0
     assert_same_results(out, tmp_path / "serial")
+
+
+def test_a_signal_as_the_last_epoch_ends_stops_before_scoring_and_a_rerun_scores(ngsim_dir, tmp_path, monkeypatch,
+                                                                                 capsys):
+    """The request arrives during the last validation pass: nothing is left to train, so the run
+    stops before scoring (exit 130, no result), and the rerun scores the saved training as is."""
+    from benchmark.training import TorchPredictor
+
+    monkeypatch.setenv("BENCH_CACHE", str(tmp_path / "cache"))
+    evaluate, calls = TorchPredictor.evaluate_loss, []
+
+    def evaluate_then_signal(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:                          # the quick profile's 4th and last epoch
+            os.kill(os.getpid(), signal.SIGINT)
+        return evaluate(self, *args, **kwargs)
+
+    quick = [a for k, v in {"hidden_scale": "0.25", "max_train_batches": "2", "max_val_batches": "1",
+                            "batch_size": "32"}.items() for a in ("--set", f"cslstm.{k}={v}")]
+    args = ["run", "--models", "cslstm", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--bootstrap", "20",
+            "--no-progress"] + quick
+    monkeypatch.setattr(TorchPredictor, "evaluate_loss", evaluate_then_signal)
+    assert main(args + ["--out", str(tmp_path / "runs")]) == 130
+    assert "cslstm: stopped by SIGINT as its training finished; the training is saved" in capsys.readouterr().err
+    assert not list((tmp_path / "runs").glob("*.json"))
+    assert main(args + ["--out", str(tmp_path / "runs")]) == 0
+    assert len(calls) == 4                           # the rerun trained no epoch: it scored the saved one
+    monkeypatch.setattr(TorchPredictor, "evaluate_loss", evaluate)
+    monkeypatch.setenv("BENCH_CACHE", str(tmp_path / "cache-fresh"))
+    assert main(args + ["--out", str(tmp_path / "fresh")]) == 0
+    assert_same_results(tmp_path / "runs", tmp_path / "fresh")
