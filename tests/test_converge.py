@@ -5,7 +5,6 @@ train_stride protocol field."""
 from __future__ import annotations
 
 import math
-import os
 import signal
 import threading
 from types import SimpleNamespace
@@ -20,7 +19,7 @@ from benchmark.errors import BenchError
 from benchmark.interrupt import Interrupted, StopRequest, graceful_stop
 from benchmark.protocol import Protocol
 from benchmark.windowing import split_sets
-from tests.test_training import PROTOCOL, TRAIN, VAL, TinyModel, params, same_params
+from tests.test_training import PROTOCOL, TRAIN, VAL, SignalledAt, TinyModel, params, same_params
 
 
 def converge_model(workdir=None, **options) -> TinyModel:
@@ -135,28 +134,13 @@ def test_an_interrupted_converge_run_resumes_bit_identically(tmp_path):
     assert a["stop_reason"] == b["stop_reason"] and a["steps"] == b["steps"]
 
 
-class SignalledAt(TinyModel):
-    """Sends its own process `signum` during training step `at` (as a user's kill would)."""
-
-    at, signum = 7, signal.SIGTERM
-
-    def train_step(self, inputs, optimizer, phase, grad_clip):
-        self.steps_taken = getattr(self, "steps_taken", 0) + 1
-        if self.steps_taken == self.at:
-            # without a stop handler the signal would end the test process instead of failing the test
-            handler = signal.getsignal(self.signum)
-            assert type(getattr(handler, "__self__", None)).__name__ == "StopRequest", "no stop handler"
-            os.kill(os.getpid(), self.signum)
-        return super().train_step(inputs, optimizer, phase, grad_clip)
-
-
 @pytest.mark.parametrize("at", [7, 4])          # mid-epoch; an epoch's last batch (4 batches of 16)
 def test_a_signal_stops_at_the_step_under_way_and_resuming_loses_nothing(tmp_path, at):
     options = {"eval_every": "3", "patience": "6", "max_steps": "14", "max_pretrain_steps": "6",
                "max_val_batches": "1"}
     ctx = FitContext(PROTOCOL, profile="converge", workdir=tmp_path, progress=False, options=options)
     before = signal.getsignal(signal.SIGTERM)
-    stopped = type("Stopped", (SignalledAt,), {"at": at})(ctx)
+    stopped = type("Stopped", (SignalledAt,), {"at": at, "signum": signal.SIGTERM})(ctx)
     with pytest.raises(Interrupted, match=f"stopped by SIGTERM at step {at} of at most 14") as caught:
         stopped.fit(TRAIN, VAL)
     assert caught.value.exit_code == 128 + signal.SIGTERM

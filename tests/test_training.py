@@ -327,17 +327,17 @@ def test_resume_after_sigkill_ends_equal_to_an_uninterrupted_run(tmp_path, one_t
 
 
 class SignalledAt(TinyModel):
-    """Sends its own process SIGINT during training step `at` (a user's Ctrl-C)."""
+    """Sends its own process `signum` during training step `at` (SIGINT: a user's Ctrl-C)."""
 
-    at = 7
+    at, signum = 7, signal.SIGINT
 
     def train_step(self, inputs, optimizer, phase, grad_clip):
         self.steps_taken = getattr(self, "steps_taken", 0) + 1
         if self.steps_taken == self.at:
-            # without a stop handler the signal would stop the test run instead of failing the test
-            handler = signal.getsignal(signal.SIGINT)
+            # without a stop handler the signal would end the test process instead of failing the test
+            handler = signal.getsignal(self.signum)
             assert type(getattr(handler, "__self__", None)).__name__ == "StopRequest", "no stop handler"
-            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), self.signum)
         return super().train_step(inputs, optimizer, phase, grad_clip)
 
 
