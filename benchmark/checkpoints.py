@@ -1,6 +1,7 @@
 """Training checkpoints of a `TorchPredictor`: written after every epoch (every evaluation under
-the converge profile) under `context.workdir`, read back to resume an interrupted fit so that it
-ends bit-identical to an uninterrupted one.
+the converge profile), and at the step under way when a stop is asked for (`benchmark.interrupt`),
+under `context.workdir`; read back to resume an interrupted fit so that it ends bit-identical to
+an uninterrupted one.
 
 A checkpoint holds the network, optimiser and scheduler states, the best-epoch bookkeeping, the
 curve so far and the torch RNG states, keyed by a fingerprint of everything that must match for

@@ -14,8 +14,10 @@ One rule for every model, so that no model is compared at a different point of i
 - a phase has plateaued when `patience` steps have passed since its best evaluation; training
   stops when the last phase has plateaued ("converged") or after `max_steps` steps in all
   ("capped"); the kept network is the best evaluation of the last phase;
-- a checkpoint is written at every evaluation and at the end of every epoch; a killed run resumes
-  from it and ends bit-identical to an uninterrupted one (batch order derived from (seed, epoch)).
+- a checkpoint is written at every evaluation, at the end of every epoch and, when SIGINT or
+  SIGTERM asks for a stop (`benchmark.interrupt`), at the step under way; a stopped or killed run
+  resumes from it and ends bit-identical to an uninterrupted one (batch order derived from (seed,
+  epoch)).
 
 Each rule value is a trainer option (`--set cslstm.patience=8000`); results record the rule used,
 the steps, epochs, wall seconds, the validation curve and the stopping reason (`training_report`).

@@ -1,9 +1,9 @@
 """Stopping a long training at a step boundary, with its checkpoint, on SIGINT or SIGTERM.
 
 `graceful_stop()` is a context manager: inside it, the first SIGINT (Ctrl-C) or SIGTERM does not
-stop the process but sets the yielded request; the converge training loop looks at it after
-every step, writes its checkpoint and raises `Interrupted`, so rerunning the same command resumes
-from that very step. A second SIGINT after a first one stops at once (KeyboardInterrupt: at most
+stop the process but sets the yielded request; the training loops (`benchmark.converge`, the
+epoch trainer in `benchmark.training`) look at it after every step, write their checkpoint and
+raise `Interrupted`, so rerunning the same command resumes from that very step. A second SIGINT after a first one stops at once (KeyboardInterrupt: at most
 the steps since the last checkpoint are lost); any other repeat only repeats the request.
 
 Sweep workers take their stop requests from the sweep instead of from signals: `ignore_signals`

@@ -8,9 +8,10 @@ for every model so that their numbers are comparable:
   `epochs`; Adam; gradient-norm clipping; optional cosine-warm-restarts scheduler;
 - validation after every epoch; the returned network is the best validation epoch of the LAST
   phase (MSE and NLL values are not comparable, so the selection restarts when the phase changes);
-- a checkpoint (benchmark.checkpoints) after every epoch under `context.workdir`, from which an interrupted run resumes
-  and ends bit-identical to an uninterrupted one (epoch shuffles are derived from (seed, epoch),
-  and the torch RNG state is checkpointed);
+- a checkpoint (benchmark.checkpoints) after every epoch under `context.workdir`, and part-way
+  through an epoch when SIGINT or SIGTERM asks for a stop (benchmark.interrupt), from which an
+  interrupted run resumes and ends bit-identical to an uninterrupted one (epoch shuffles are
+  derived from (seed, epoch), and the torch RNG state is checkpointed);
 - `train_fraction` (a seeded random subset of the training samples), tqdm progress, device.
 
 Positions are metres in the Batch frame; NLL values are nats with densities in m^-2.
