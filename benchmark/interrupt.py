@@ -3,8 +3,9 @@
 `graceful_stop()` is a context manager: inside it, the first SIGINT (Ctrl-C) or SIGTERM does not
 stop the process but sets the yielded request; the training loops (`benchmark.converge`, the
 epoch trainer in `benchmark.training`) look at it after every step, write their checkpoint and
-raise `Interrupted`, so rerunning the same command resumes from that very step. A second SIGINT after a first one stops at once (KeyboardInterrupt: at most
-the steps since the last checkpoint are lost); any other repeat only repeats the request.
+raise `Interrupted`, so rerunning the same command resumes from that very step. A second SIGINT
+after a first one stops at once (KeyboardInterrupt: at most the steps since the last checkpoint
+are lost); any other repeat only repeats the request.
 
 Sweep workers take their stop requests from the sweep instead of from signals: `ignore_signals`
 (their pool initializer) makes a worker deaf to SIGINT and SIGTERM (a Ctrl-C reaches every process
