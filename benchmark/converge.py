@@ -30,11 +30,9 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 
-import numpy as np
 import torch
 
 from benchmark.interrupt import graceful_stop
-from benchmark.prefetch import prefetch
 
 CONVERGE_RULE: dict = {
     "eval_every": 500,             # steps between two validation checks
@@ -156,15 +154,13 @@ def _train_until_stopped(predictor, train, val, hp, optimizer, scheduler, run, c
     `graceful_stop` request) is set, the step under way finishes, the checkpoint is written at it
     and Interrupted is raised: a resumed run goes on from that step as if never stopped."""
     # imported here: benchmark.training imports this module
-    from benchmark.training import TensorBatch
+    from benchmark.training import epoch_batches
 
-    batch_size = hp["batch_size"]
     while state.stop_reason is None:
-        order = np.random.default_rng([predictor.context.seed, state.epoch]).permutation(len(train))
         started = time.perf_counter()
         first = state.batches_done
-        batches = iter(prefetch((train.gather(order[b * batch_size:(b + 1) * batch_size])
-                                 for b in range(first, run.n_batches)), TensorBatch.from_batch, predictor.device))
+        batches = epoch_batches(train, predictor.context.seed, state.epoch, hp["batch_size"], first, run.n_batches,
+                                predictor.device)
         try:
             for b, inputs in enumerate(batches, start=first):
                 loss = predictor.train_step(inputs, optimizer, state.phase, hp["grad_clip"])

@@ -424,11 +424,8 @@ class TorchPredictor(Predictor):
         checkpoint is written part-way (`progress`) and Interrupted raised."""
         self.network.train()
         epoch, first = progress.epoch, progress.batches_done
-        order = np.random.default_rng([self.context.seed, epoch]).permutation(np.arange(len(train)))
-        size = hp["batch_size"]
-        n_batches = _batch_count(len(train), size, hp["max_train_batches"])
-        batches = iter(prefetch((train.gather(order[b * size:(b + 1) * size]) for b in range(first, n_batches)),
-                                TensorBatch.from_batch, self.device))    # gathered ahead in a background thread
+        n_batches = _batch_count(len(train), hp["batch_size"], hp["max_train_batches"])
+        batches = epoch_batches(train, self.context.seed, epoch, hp["batch_size"], first, n_batches, self.device)
         bar = tqdm(total=n_batches, initial=first, desc=f"{self.name} epoch {epoch + 1}/{hp['epochs']} {phase}",
                    disable=not self.context.progress, leave=False, unit="batch")
         started = time.perf_counter()
@@ -579,6 +576,15 @@ def net_output_to_prediction(out: NetOutput) -> Prediction:
         lat_probs=softmax(out.lat_logits), lon_probs=softmax(out.lon_logits),
         mode_maneuvers=None if out.mode_maneuvers is None else out.mode_maneuvers.cpu().numpy(),
         extras={k: v.detach().cpu().numpy() for k, v in out.extras.items()})
+
+
+def epoch_batches(train: SampleSet, seed: int, epoch: int, batch_size: int, first: int, end: int, device):
+    """An iterator over TensorBatches `first` to `end` - 1 of epoch `epoch`'s shuffle of `train`
+    (the order derived from (seed, epoch), so a resumed epoch sees the batches it would have),
+    gathered ahead in a background thread. Close it when leaving early."""
+    order = np.random.default_rng([seed, epoch]).permutation(len(train))
+    return iter(prefetch((train.gather(order[b * batch_size:(b + 1) * batch_size]) for b in range(first, end)),
+                         TensorBatch.from_batch, device))
 
 
 def _batch_count(n_samples: int, batch_size: int, cap: int | None) -> int:
