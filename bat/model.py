@@ -56,6 +56,11 @@ Readings chosen where the paper is ambiguous (each one is tested in tests/test_b
    mode's decoder input is the fused context concatenated with the one-hot (lat, lon) of that
    mode, then an MLP, repeated over the T future steps into the LSTM 128. The mixture weight of
    mode (l, m) is P(lat = l) * P(lon = m), from the predicted probabilities only.
+   In training mode, with the batch's maneuver labels, only the true maneuver's mode is decoded
+   (K = 1, as CS-LSTM(M) and the reference implementations train): the loss (P4) reads that mode
+   alone, so decoding the other modes changed nothing but the time a step takes. The loss has
+   the same value either way (pinned by a test); only the rounding of the weight gradients, summed
+   over fewer rows, differs.
 5. Ablations: A (`coordinates="cartesian"`) feeds (x, y) instead of (rho, theta) to every
    position-encoding layer and decodes Cartesian Gaussians (the paper's model A is "Cartesian
    coordinates"); B removes `behaviour` (and the behaviour inputs of the interaction encodings);
@@ -86,12 +91,14 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from bat import graph
+from benchmark.errors import BenchError
 from benchmark.training import NetOutput, TensorBatch
 
 # Bump whenever the network, its inputs or its training change what a trained BAT predicts, so that
 # stored results and checkpoints of an older BAT are not reused (part of every BAT run's key).
-# 1: first implementation; 2: the paper's polar outputs, scene graph, neighbours' behaviour, NLL + RMSE.
-NETWORK_VERSION = "2"
+# 1: first implementation; 2: the paper's polar outputs, scene graph, neighbours' behaviour, NLL + RMSE;
+# 3: training decodes only the true maneuver's mode (same loss, other gradient rounding).
+NETWORK_VERSION = "3"
 NUM_BEHAVIOUR_FEATURES = 9      # degree, closeness, eigenvector, BLE x3, BIE x3 (bat.graph)
 NUM_MEASURES = len(graph.MEASURES)
 GRAPH_RULES = ("scene", "grid")
@@ -345,7 +352,8 @@ class ManeuverDecoder(nn.Module):
     """Fused context (B, F) -> maneuver logits and one bivariate Gaussian track per mode.
 
     Returns lat_logits (B, L), lon_logits (B, M) and raw (B, K, T, 5), mode k = lat * M + lon; the
-    five raw outputs per step are read by `cartesian_gaussian` or `polar_gaussian`.
+    five raw outputs per step are read by `cartesian_gaussian` or `polar_gaussian`. With `modes`
+    (B,) int, only mode modes[b] of sample b is decoded: raw is (B, 1, T, 5) (teacher forcing).
     """
 
     def __init__(self, cfg: BATConfig):
@@ -365,9 +373,14 @@ class ManeuverDecoder(nn.Module):
         eye_lat, eye_lon = torch.eye(num_lat), torch.eye(num_lon)
         return torch.cat([eye_lat.repeat_interleave(num_lon, 0), eye_lon.repeat(num_lat, 1)], 1)
 
-    def forward(self, fused: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        B, K, T = fused.shape[0], self.cfg.num_modes, self.cfg.fut_len
-        onehots = self.mode_onehots.unsqueeze(0).expand(B, K, -1)
+    def forward(self, fused: Tensor, modes: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        B, T = fused.shape[0], self.cfg.fut_len
+        if modes is None:
+            K = self.cfg.num_modes
+            onehots = self.mode_onehots.unsqueeze(0).expand(B, K, -1)
+        else:
+            K = 1
+            onehots = self.mode_onehots[modes].unsqueeze(1)                            # (B, 1, L+M)
         per_mode = torch.cat([fused.unsqueeze(1).expand(B, K, -1), onehots], -1)     # (B, K, F+L+M)
         step_input = self.mlp(per_mode).reshape(B * K, 1, -1).expand(B * K, T, -1)
         hidden, _ = self.lstm(step_input)
@@ -468,12 +481,29 @@ class BATNetwork(nn.Module):
             parts.append(pooled)
         return self.fusion(torch.cat(parts, -1)), attention
 
+    def true_modes(self, inputs: TensorBatch) -> Tensor | None:
+        """(B,) the true maneuver's mode lat * M + lon in training mode with labels, else None."""
+        if not self.training or inputs.lat is None or inputs.lon is None:
+            return None
+        lat, lon = inputs.lat.to(torch.int64), inputs.lon.to(torch.int64)
+        if bool(((lat < 0) | (lat >= self.cfg.num_lat) | (lon < 0) | (lon >= self.cfg.num_lon)).any()):
+            raise BenchError(f"maneuver labels exceed BAT's {self.cfg.num_lat} lateral x {self.cfg.num_lon} "
+                             "longitudinal classes (do the protocol's class counts match the model's?)")
+        return lat * self.cfg.num_lon + lon
+
     def forward_parts(self, inputs: TensorBatch) -> dict:
-        """All outputs as a dict of tensors (the NetOutput fields; sigma are std devs, metres)."""
+        """All outputs as a dict of tensors (the NetOutput fields; sigma are std devs, metres).
+
+        In training mode with labels, the true maneuver's mode only (K = 1, log_probs 0, no
+        mode_maneuvers: the shared losses then score that single mode); else every mode."""
         fused, attention = self.encode(inputs)
-        lat_logits, lon_logits, raw = self.decoder(fused)
-        log_probs = (torch.log_softmax(lat_logits, -1).unsqueeze(-1)
-                     + torch.log_softmax(lon_logits, -1).unsqueeze(-2)).flatten(1)      # (B, L*M)
+        modes = self.true_modes(inputs)
+        lat_logits, lon_logits, raw = self.decoder(fused, modes)
+        if modes is None:
+            log_probs = (torch.log_softmax(lat_logits, -1).unsqueeze(-1)
+                         + torch.log_softmax(lon_logits, -1).unsqueeze(-2)).flatten(1)  # (B, L*M)
+        else:
+            log_probs = fused.new_zeros(len(fused), 1)
         unit = self.cfg.length_unit_m
         extras = {} if attention is None else {"attention": attention}
         if self.cfg.output_frame == "polar":
@@ -487,7 +517,7 @@ class BATNetwork(nn.Module):
             "log_probs": log_probs,
             "lat_logits": lat_logits,
             "lon_logits": lon_logits,
-            "mode_maneuvers": self.mode_maneuvers,
+            "mode_maneuvers": self.mode_maneuvers if modes is None else None,
             "extras": extras,
         }
 

@@ -249,6 +249,38 @@ def test_loss_is_nll_plus_rmse_plus_cross_entropy_of_the_true_maneuver_mode(loss
     assert float(model.loss(out, inputs, "nll")) == pytest.approx(expected, rel=1e-9)
 
 
+@pytest.mark.parametrize("cls", [BAT, BATCartesian, BATNoPriority])
+@pytest.mark.parametrize("phase", ["nll", "mse"])
+def test_training_decodes_only_the_true_mode_and_the_loss_is_the_same_bits(cls, phase):
+    """Reading 4: in training the decoder runs the true maneuver's mode alone; the loss, which reads
+    that mode only, is bit for bit the one of the all-mode eval-mode forward on the same weights."""
+    batch = make_batch(16, seed=5)
+    model = make_model(cls)
+    inputs = TensorBatch.from_batch(batch, "cpu")
+    model.network.eval()
+    with torch.no_grad():
+        every_mode = model.network(inputs)
+        eval_loss = model.loss(every_mode, inputs, phase)
+    model.network.train()
+    with torch.no_grad():
+        true_mode = model.network(inputs)
+        train_loss = model.loss(true_mode, inputs, phase)
+    assert every_mode.mu.shape[1] == 6 and true_mode.mu.shape[1] == 1
+    assert true_mode.mode_maneuvers is None
+    k = torch.as_tensor(batch.lat * 2 + batch.lon)
+    assert torch.equal(true_mode.mu[:, 0], every_mode.mu[torch.arange(16), k])
+    assert torch.equal(train_loss, eval_loss)
+
+
+def test_labels_outside_the_classes_are_refused_in_training():
+    batch = make_batch(4, seed=5)
+    batch.lat[1] = 3
+    model = make_model(BAT)
+    model.network.train()
+    with pytest.raises(BenchError, match="maneuver labels exceed BAT's 3 lateral x 2 longitudinal classes"):
+        model.network(TensorBatch.from_batch(batch, "cpu"))
+
+
 # -- options and hyper-parameters -----------------------------------------------------------
 
 

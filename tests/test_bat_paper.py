@@ -116,6 +116,7 @@ def test_scoring_and_training_use_the_same_exact_polar_nll():
     model = make_model(BAT)
     batch = synthetic_batch(6, DEO2018, 3)
     inputs = TensorBatch.from_batch(batch)
+    model.network.eval()                     # every mode, as predict decodes them
     out = model.network(inputs)
     pred = model.predict(batch)
     scores = score_arrays(pred, batch.fut, batch.fut_mask, batch.lat, batch.lon, batch.subset, DEO2018, batch.ids)

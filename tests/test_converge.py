@@ -272,11 +272,12 @@ def test_every_training_step_runs_in_training_mode(profile):
     assert len(model.modes) >= 8 and all(model.modes)
 
 
-@pytest.mark.parametrize("name", ["cslstm", "slstm", "bat"])
+@pytest.mark.parametrize("name", ["cslstm", "slstm"])
 def test_models_without_mode_dependent_layers_train_the_same_bits_in_eval_mode(name, one_thread):
     """Why the converge results trained before the fix above stand: these networks have no dropout,
     normalisation or mode switch, so a step in eval mode computes the same loss and gradients, bit
-    for bit, as in training mode (CPU). CS-LSTM(M) decodes every mode in eval mode: not the same bits."""
+    for bit, as in training mode (CPU). CS-LSTM(M), and BAT since its network version 3, decode
+    every mode in eval mode and the true one only in training mode: not the same bits."""
     import copy
 
     from benchmark import registry
