@@ -63,7 +63,10 @@ def audit(results: list[dict], runs_dir: Path) -> list[dict]:
     """[{model, switch, rmse (H,), delta (H,) vs 'as run'}]; rmse None where a switch does not apply
     (oracle needs a model whose modes are maneuvers)."""
     rows = []
+    labels = [_label(r) for r in results]
     for result in results:
+        # several seeds of one configuration: each seed's rows are named by it
+        label = _label(result) + (f" seed {result['seed']}" if labels.count(_label(result)) > 1 else "")
         arrays = stored(result, runs_dir)
         base = protocol_of(result)
         reference = None
@@ -75,7 +78,7 @@ def audit(results: list[dict], runs_dir: Path) -> list[dict]:
             if reference is None:
                 reference = rmse
             delta = None if rmse is None else rmse - reference
-            rows.append({"model": _label(result), "switch": name, "rmse": rmse, "delta": delta})
+            rows.append({"model": label, "switch": name, "rmse": rmse, "delta": delta})
     return rows
 
 

@@ -64,6 +64,15 @@ def test_audit_switches_worked_by_hand(tmp_path):
     np.testing.assert_allclose(rows["error_frame=polar"], 0.1 * (s + 1), rtol=RTOL)
 
 
+def test_several_seeds_of_one_model_are_named_by_seed(tmp_path):
+    seeds = []
+    for seed in (0, 2):
+        result = hand_made(tmp_path, name=f"m{seed}")
+        seeds.append(dict(result, model="m", seed=seed))
+    models = {r["model"] for r in audit(seeds + [hand_made(tmp_path, name="other")], tmp_path)}
+    assert models == {"m seed 0", "m seed 2", "other"}
+
+
 def test_as_released_combination_worked_by_hand(tmp_path):
     rows = by_switch(audit([hand_made(tmp_path)], tmp_path))
     per_step = []
