@@ -59,8 +59,7 @@ def why_not_checked(result) -> str | None:
     if result["model"] not in CHEAP_MODELS:
         return f"{result['model']}: not one of the models cheap to recompute ({', '.join(CHEAP_MODELS)})"
     if result["dataset"] == "sim-us101":
-        return ("sim-us101 must be simulated first (expensive); its committed results come from an older "
-                "6-minute world and are regenerated with the current one")
+        return "sim-us101 must be simulated first (45 minutes of traffic, minutes of work): not rebuilt by this test"
     if "+" in result["protocol"]["name"] or result.get("train_fraction", 1) != 1:
         return "protocol overrides or a training fraction: not rebuilt by this test"
     seconds = result.get("train_seconds", 0) + result.get("eval_seconds", 0)
