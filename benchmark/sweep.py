@@ -548,11 +548,12 @@ class Progress:
     def __init__(self, total: int, workers: int, estimates: dict):
         self.total, self.workers, self.estimates = total, workers, estimates
         self.done, self.failed, self.stopped, self.start, self.durations = 0, 0, 0, time.perf_counter(), []
+        self.started: int | None = None       # cells handed to a worker, where the executor counts them
 
     def line(self, what: str) -> str:
         finished = self.done + self.failed + self.stopped
         left = self.total - finished
-        running = min(self.workers, left)
+        running = min(self.workers, left) if self.started is None else self.started - finished
         elapsed = time.perf_counter() - self.start
         if self.durations:
             per_cell = sum(self.durations) / len(self.durations)
@@ -560,8 +561,9 @@ class Progress:
         else:
             known = [v for v in self.estimates.values() if v is not None]
             remaining = sum(known) / max(1, self.workers) if known else None
-        return (f"sweep: [{self.done} done, {running} running, {self.failed} failed, {left - running} waiting] "
-                f"{fmt_seconds(elapsed)} elapsed, ~{fmt_seconds(remaining)} left; {what}")
+        stopped = f", {self.stopped} stopped" if self.stopped else ""
+        return (f"sweep: [{self.done} done, {running} running, {self.failed} failed{stopped}, {left - running} "
+                f"waiting] {fmt_seconds(elapsed)} elapsed, ~{fmt_seconds(remaining)} left; {what}")
 
 
 def run_sweep(sweep: Sweep, dry_run: bool = False, progress: bool = True) -> list[dict]:
@@ -664,6 +666,7 @@ def run_local(sweep: Sweep, todo: list[Plan]) -> list[dict]:
                     p = waiting.pop(0)
                     running[pool.submit(run_cell, p.cell, str(sweep.out), sweep.n_boot, str(log_path(sweep, p)),
                                         threads)] = p
+                    track.started = (track.started or 0) + 1
                 if not running:
                     break
                 finished, _ = wait(running, timeout=1.0, return_when=FIRST_COMPLETED)

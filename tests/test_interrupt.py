@@ -13,7 +13,7 @@ from benchmark.cli import main
 from tests.test_sweep import assert_same_results
 
 ROOT = Path(__file__).resolve().parent.parent
-RULE = {"cslstm.hidden_scale": "0.25", "cslstm.max_steps": "60", "cslstm.eval_every": "10",
+RULE = {"cslstm.hidden_scale": "0.25", "cslstm.max_steps": "300", "cslstm.eval_every": "10",
         "cslstm.patience": "1000", "cslstm.max_pretrain_steps": "10", "cslstm.max_val_batches": "1"}
 
 
@@ -47,11 +47,12 @@ def test_a_stopped_sweep_resumes_to_the_uninterrupted_result(ngsim_dir, tmp_path
             os.killpg(driver.pid, signal.SIGKILL)
     assert driver.returncode == 128 + signal.SIGTERM, stderr
     assert "sweep stopped by SIGTERM: 1 running cell(s) saved a checkpoint and 1 did not start" in stderr
+    assert "[0 done, 0 running, 0 failed, 1 stopped, 1 waiting]" in stdout
     (log_file,) = (out / "logs").glob("ngsim__cslstm__*.log")
     log = log_file.read_text()
     assert "converge training stopped by the sweep's stop request at step" in log
     step = int(log.split("stopped by the sweep's stop request at step ")[1].split()[0])
-    assert 0 < step < 60, "the stop was to land mid-training"
+    assert 0 < step < 300, "the stop was to land mid-training"
     assert not list(out.glob("*.json"))
 
     assert main(["sweep"] + sweep_args(ngsim_dir, out) + ["--workers", "1"]) == 0
