@@ -57,7 +57,7 @@ class StopRequest:
     def requested(self) -> str | None:
         if _pending["signum"] is not None:
             return signal.Signals(_pending["signum"]).name
-        return "the sweep's stop request" if any(event.is_set() for event in _watched) else None
+        return "the sweep's stop request" if stop_was_requested() else None
 
     def handle(self, signum, frame) -> None:
         _pending["interrupts"] += signum == signal.SIGINT
