@@ -1,12 +1,14 @@
 """The README's headline tables say what the committed converge leaderboard says: every RMSE cell
 (mean and interval) and the 5 s NLL of each measured row, no measured model left out, and every
-cell of its paired-difference table against CS-LSTM.
+cell of its paired-difference tables against BAT and against CS-LSTM.
 
 The leaderboard itself is re-rendered from the committed results by test_committed_leaderboards,
 so a number typed into the README by hand cannot drift from what the code produces."""
 
 import re
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 LEADERBOARD = ROOT / "leaderboards" / "sim-us101__deo2018__converge.md"
@@ -31,8 +33,8 @@ def leaderboard_rows(section: str) -> dict[str, list[str]]:
 
 
 def readme_rows(which: int = 0) -> dict[str, list[str]]:
-    """model -> its cells in the README's headline table number `which` (0: RMSE and NLL 5 s, 1: the
-    paired differences), measured rows only."""
+    """model -> its cells in the README's headline table number `which` (0: RMSE and NLL 5 s, 1 and
+    2: the paired differences against BAT and against CS-LSTM), measured rows only."""
     text = (ROOT / "README.md").read_text()
     block = text[text.index(HEADLINE_START):]
     table = [part for part in block.split("\n\n") if part.startswith("| model | runs |")][which]
@@ -53,10 +55,11 @@ def test_readme_headline_rows_are_the_leaderboards_numbers():
         assert values[5] == nll[model][4], model
 
 
-def test_readme_paired_table_is_the_leaderboards_paired_block():
-    paired = leaderboard_rows("RMSE difference to cslstm per horizon (overall)")
-    readme = readme_rows(1)
-    assert set(readme) == set(paired) - {"cslstm (reference)"}
+@pytest.mark.parametrize("which, reference", [(1, "bat"), (2, "cslstm")])
+def test_readme_paired_table_is_the_leaderboards_paired_block(which, reference):
+    paired = leaderboard_rows(f"RMSE difference to {reference} per horizon (overall)")
+    readme = readme_rows(which)
+    assert set(readme) == set(paired) - {f"{reference} (reference)"}
     for model, values in readme.items():
         assert values == paired[model], model
 
