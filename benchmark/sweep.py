@@ -16,6 +16,7 @@ cluster).
 from __future__ import annotations
 
 import contextlib
+import heapq
 import io
 import itertools
 import json
@@ -303,11 +304,21 @@ def plan(sweep: Sweep, dry_run: bool = False) -> list[Plan]:
     return plans
 
 
-def result_seconds(result: dict) -> tuple[float, float]:
+def result_cap(result: dict) -> int | None:
+    """The step cap a stored converge result trained under (None for other profiles)."""
+    return ((result.get("training") or {}).get("rule") or {}).get("max_steps")
+
+
+def result_seconds(result: dict, step_cap: int | None = None) -> tuple[float, float]:
     """(training, scoring) wall seconds of a stored result; a training resumed from a checkpoint
-    counts over every resumption (its `training.wall_seconds`), not only the last one."""
+    counts over every resumption (its `training.wall_seconds`), not only the last one. With
+    `step_cap`, a converge training run under another cap is scaled to that cap at its own rate
+    (`--set M.max_steps=40000` after runs at 20,000 steps costs about twice as much)."""
     train = float(result.get("train_seconds", 0))
     train = max(train, float((result.get("training") or {}).get("wall_seconds", 0)))
+    cap = result_cap(result)
+    if step_cap and cap and cap != step_cap:
+        train *= step_cap / cap
     return train, float(result.get("eval_seconds", 0))
 
 
@@ -319,10 +330,12 @@ def add_estimates(plans: list[Plan], previous: list[dict]):
     an estimate: profiles differ by orders of magnitude)."""
     for p in plans:
         same = [r for r in previous if r.get("model") == p.cell.model and r.get("dataset") == p.cell.dataset]
-        exact = [result_seconds(r) for r in same if r.get("profile") == p.cell.profile]
+        exact = [result_seconds(r, p.step_cap) for r in same if r.get("profile") == p.cell.profile]
         if exact:
             p.estimate_s = median([t + e for t, e in exact])
             p.estimate_from = f"{len(exact)} previous run{'s' if len(exact) > 1 else ''}"
+            if any(result_cap(r) not in (None, p.step_cap) for r in same if r.get("profile") == p.cell.profile):
+                p.estimate_from += f", training scaled to the cap of {p.step_cap:,} steps"
         elif same:
             others = sorted({r.get("profile") for r in same})
             took = [f"{o} took {fmt_seconds(median([sum(result_seconds(r)) for r in same if r.get('profile') == o]))}"
@@ -399,6 +412,16 @@ def resume_state(p: Plan) -> str:
     return f", {where} the end of epoch {r['epochs_done']}"
 
 
+def wall_seconds(durations: list[float], workers: int) -> float:
+    """Wall time of cells of these durations run in this order by `workers` workers, each cell
+    starting on the first worker to come free (as the local executor starts them): a cell is never
+    split, so one long cell is at least its own length however many workers there are."""
+    free = [0.0] * max(1, workers)
+    for d in durations:
+        heapq.heapreplace(free, free[0] + d)
+    return max(free)
+
+
 def describe(plans: list[Plan], workers: int) -> str:
     """The dry-run listing: one line per cell, then the totals."""
     lines = []
@@ -428,7 +451,7 @@ def describe(plans: list[Plan], workers: int) -> str:
     elif todo:
         lines.append(f"{head}; estimated {fmt_seconds(total)} of work"
                      + (f" for the {len(known)} with an estimate" if len(known) != len(todo) else "")
-                     + f", about {fmt_seconds(total / max(1, workers))} wall time on {workers} worker"
+                     + f", about {fmt_seconds(wall_seconds(known, workers))} wall time on {workers} worker"
                      + ("s" if workers > 1 else ""))
     else:
         lines.append(f"{head}.")

@@ -8,7 +8,7 @@ import torch
 
 from benchmark import registry
 from benchmark.checkpoints import CHECKPOINT_SUFFIX, saved_progress
-from benchmark.sweep import Cell, Plan, add_estimates, describe, result_seconds
+from benchmark.sweep import Cell, Plan, add_estimates, describe, result_seconds, wall_seconds
 
 
 def converge_checkpoint(workdir: Path, step: int, seconds: float, phase: str = "nll") -> Path:
@@ -40,6 +40,21 @@ def test_result_seconds_counts_every_resumption():
     assert result_seconds({"train_seconds": 13.0, "eval_seconds": 9.0}) == (13.0, 9.0)
 
 
+def test_result_seconds_scales_a_converge_training_to_another_step_cap():
+    capped = {"train_seconds": 3700.0, "eval_seconds": 230.0, "training": {"rule": {"max_steps": 20000}}}
+    assert result_seconds(capped) == (3700.0, 230.0)
+    assert result_seconds(capped, 20000) == (3700.0, 230.0)
+    assert result_seconds(capped, 40000) == (7400.0, 230.0)          # scoring does not grow with the cap
+    assert result_seconds({"train_seconds": 13.0, "eval_seconds": 9.0}, 40000) == (13.0, 9.0)  # no cap known
+
+
+def test_wall_time_never_splits_a_cell_across_workers():
+    assert wall_seconds([7200.0], 2) == 7200.0                        # not 3600: one cell, one worker
+    assert wall_seconds([3.0, 3.0, 2.0, 2.0, 2.0], 2) == 7.0          # 3+2+2 and 3+2, in this order
+    assert wall_seconds([1.0, 1.0, 4.0], 2) == 5.0                    # the long cell starts last
+    assert wall_seconds([4.0, 2.0], 1) == 6.0
+
+
 def plan(model: str, seed: int, resume=None, cap=None) -> Plan:
     cell = Cell(model, "sim-us101", seed=seed, profile="converge")
     return Plan(cell, "key", Path(f"{model}{seed}.json"), False, resume=resume, step_cap=cap)
@@ -62,6 +77,11 @@ def test_estimates_from_checkpoints_and_previous_runs():
     assert first_bat.estimate_s == pytest.approx(15500 * 1.36)     # no scoring time known for bat
     assert "scoring not counted" in first_bat.estimate_from
     assert no_checkpoint_bat.estimate_s is None
+
+    longer = plan("cslstm", 5, cap=40000)
+    add_estimates([longer], [dict(r, training={"rule": {"max_steps": 20000}}) for r in runs])
+    assert longer.estimate_s == 2 * 3700.0 + 230.0
+    assert "training scaled to the cap of 40,000 steps" in longer.estimate_from
 
     listing = describe([fresh, halfway, first_bat, no_checkpoint_bat], workers=2)
     assert "resumes at step 4,500 of at most 20,000 (nll phase, 1h42m trained)" in listing
