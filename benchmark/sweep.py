@@ -334,7 +334,8 @@ def add_estimates(plans: list[Plan], previous: list[dict]):
         if exact:
             p.estimate_s = median([t + e for t, e in exact])
             p.estimate_from = f"{len(exact)} previous run{'s' if len(exact) > 1 else ''}"
-            if any(result_cap(r) not in (None, p.step_cap) for r in same if r.get("profile") == p.cell.profile):
+            if p.step_cap and any(result_cap(r) not in (None, p.step_cap)
+                                  for r in same if r.get("profile") == p.cell.profile):
                 p.estimate_from += f", training scaled to the cap of {p.step_cap:,} steps"
         elif same:
             others = sorted({r.get("profile") for r in same})

@@ -82,6 +82,10 @@ def test_estimates_from_checkpoints_and_previous_runs():
     add_estimates([longer], [dict(r, training={"rule": {"max_steps": 20000}}) for r in runs])
     assert longer.estimate_s == 2 * 3700.0 + 230.0
     assert "training scaled to the cap of 40,000 steps" in longer.estimate_from
+    capped_runs = [dict(r, training={"rule": {"max_steps": 20000}}) for r in runs]
+    no_cap_known = plan("cslstm", 6)                                  # a cell with no step cap of its own
+    add_estimates([no_cap_known], capped_runs)
+    assert no_cap_known.estimate_s == 3700.0 + 230.0 and "scaled" not in no_cap_known.estimate_from
 
     listing = describe([fresh, halfway, first_bat, no_checkpoint_bat], workers=2)
     assert "resumes at step 4,500 of at most 20,000 (nll phase, 1h42m trained)" in listing
