@@ -330,12 +330,12 @@ def add_estimates(plans: list[Plan], previous: list[dict]):
     an estimate: profiles differ by orders of magnitude)."""
     for p in plans:
         same = [r for r in previous if r.get("model") == p.cell.model and r.get("dataset") == p.cell.dataset]
-        exact = [result_seconds(r, p.step_cap) for r in same if r.get("profile") == p.cell.profile]
+        matching = [r for r in same if r.get("profile") == p.cell.profile]
+        exact = [result_seconds(r, p.step_cap) for r in matching]
         if exact:
             p.estimate_s = median([t + e for t, e in exact])
             p.estimate_from = f"{len(exact)} previous run{'s' if len(exact) > 1 else ''}"
-            if p.step_cap and any(result_cap(r) not in (None, p.step_cap)
-                                  for r in same if r.get("profile") == p.cell.profile):
+            if p.step_cap and any(result_cap(r) not in (None, p.step_cap) for r in matching):
                 p.estimate_from += f", training scaled to the cap of {p.step_cap:,} steps"
         elif same:
             others = sorted({r.get("profile") for r in same})
