@@ -119,7 +119,7 @@ def test_plots_without_matplotlib(tmp_path, monkeypatch, capsys):
 def test_every_extra_named_exists():
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     for extra in ("sim", "mat", "commonroad", "plot"):
-        assert extra in extras and set(extras[extra]) <= set(extras["dev"]) | {"eclipse-sumo>=1.20"}, extra
+        assert extra in extras and set(extras[extra]) <= set(extras["dev"]) | {"eclipse-sumo==1.28.0"}, extra
     assert issubclass(MissingDependency, BenchError)
 
 
