@@ -10,13 +10,16 @@ are lost); any other repeat only repeats the request.
 Sweep workers take their stop requests from the sweep instead of from signals: `ignore_signals`
 (their pool initializer) makes a worker deaf to SIGINT and SIGTERM (a Ctrl-C reaches every process
 of the terminal; a worker dying of it would break the pool and lose the other cells' steps) and
-watches the sweep's shared event; a request then also reads as set when that event is.
+watches the sweep's shared event; a request then also reads as set when that event is, or when the
+sweep process itself has died (killed with SIGKILL or by the kernel's OOM killer): a worker then
+saves its checkpoint and stops instead of training on for hours with no one to report to.
 
 Handlers can only be installed in a process's main thread; elsewhere the context installs none.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import signal
 import sys
 import threading
@@ -57,7 +60,8 @@ class StopRequest:
     def requested(self) -> str | None:
         if _pending["signum"] is not None:
             return signal.Signals(_pending["signum"]).name
-        return "the sweep's stop request" if stop_was_requested() else None
+        return next((getattr(event, "reason", "the sweep's stop request") for event in _watched if event.is_set()),
+                    None)
 
     def handle(self, signum, frame) -> None:
         _pending["interrupts"] += signum == signal.SIGINT
@@ -103,11 +107,24 @@ def graceful_stop(message: str = TRAINING_STOP):
             signal.signal(s, handler)
 
 
+class ParentGone:
+    """An event that reads as set once the process that started this one is no longer alive."""
+
+    reason = "the end of the sweep process"
+
+    def __init__(self):
+        self._parent = multiprocessing.parent_process()
+
+    def is_set(self) -> bool:
+        return self._parent is not None and not self._parent.is_alive()
+
+
 def ignore_signals(event) -> None:
-    """Pool initializer of a sweep worker: ignore SIGINT and SIGTERM, stop when `event` is set."""
+    """Pool initializer of a sweep worker: ignore SIGINT and SIGTERM, stop when `event` is set or
+    the sweep process has died."""
     for s in STOP_SIGNALS:
         signal.signal(s, signal.SIG_IGN)
-    _watched.append(event)
+    _watched.extend([event, ParentGone()])
 
 
 def stop_was_requested() -> bool:

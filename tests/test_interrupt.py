@@ -94,3 +94,62 @@ def test_a_signal_as_the_last_epoch_ends_stops_before_scoring_and_a_rerun_scores
     monkeypatch.setenv("BENCH_CACHE", str(tmp_path / "cache-fresh"))
     assert main(args + ["--out", str(tmp_path / "fresh")]) == 0
     assert_same_results(tmp_path / "runs", tmp_path / "fresh")
+
+
+KILLED_SWEEP = '''
+import os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+import multiprocessing
+from benchmark.interrupt import StopRequest, ignore_signals, stop_was_requested
+
+
+def train_until_stopped(marks):
+    """Stands for a cell's training loop: one step per 20 ms until a stop is requested."""
+    with open(os.path.join(marks, "started"), "w") as f:
+        f.write(str(os.getpid()))
+    deadline = time.time() + 60
+    while not stop_was_requested() and time.time() < deadline:
+        time.sleep(0.02)
+    with open(os.path.join(marks, "stopped"), "w") as f:
+        f.write(str(StopRequest().requested))
+
+
+if __name__ == "__main__":
+    context = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(1, mp_context=context, initializer=ignore_signals, initargs=(context.Event(),))
+    pool.submit(train_until_stopped, sys.argv[1])
+    time.sleep(60)
+'''
+
+
+def wait_for(path: Path, seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while not path.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return path.exists()
+
+
+def test_a_worker_of_a_killed_sweep_stops_instead_of_training_on(tmp_path):
+    """SIGKILL of the sweep process (no handler runs, no stop event is set): its worker sees that
+    the sweep is gone and stops as on a stop request, naming why."""
+    script = tmp_path / "killed_sweep.py"
+    script.write_text(KILLED_SWEEP)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    sweep = subprocess.Popen([sys.executable, str(script), str(tmp_path)], env=env)
+    worker = None
+    try:
+        assert wait_for(tmp_path / "started", 60), "the worker never started"
+        worker = int((tmp_path / "started").read_text())
+        time.sleep(0.3)
+        assert not (tmp_path / "stopped").exists()          # alive sweep, no request: trains on
+        sweep.kill()
+        sweep.wait()
+        assert wait_for(tmp_path / "stopped", 10), "the worker trains on after its sweep was killed"
+        assert (tmp_path / "stopped").read_text() == "the end of the sweep process"
+    finally:
+        sweep.kill()
+        if worker is not None:
+            try:
+                os.kill(worker, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
