@@ -83,6 +83,7 @@ class Plan:
     resume: dict | None = None        # what the cell's training checkpoint says (saved_progress)
     running: str | None = None        # "pid N, since ..." when another process is running the cell now
     step_cap: int | None = None       # the converge profile's max_steps for this cell
+    replaces: str = ""                # why the result file already at `path` does not count, if one is there
 
 
 @dataclass
@@ -292,6 +293,8 @@ def plan(sweep: Sweep, dry_run: bool = False) -> list[Plan]:
             continue
         key, path = planned(cfg, cell.model, protocol, adapter, fingerprint, options)
         p = Plan(cell, key, path, finished(path, key) is not None)
+        if not p.done and path.exists():
+            p.replaces = why_stale(path, fingerprint)
         if not p.done:
             p.resume = saved_progress(checkpoint_dir(cell.model, key))
             p.running = lock_holder(lock_path(cell.model, key))
@@ -302,6 +305,19 @@ def plan(sweep: Sweep, dry_run: bool = False) -> list[Plan]:
         dup = next(p for p in paths if paths.count(p) > 1)
         raise BenchError(f"two cells of the sweep write the same result file {dup}")
     return plans
+
+
+def why_stale(path: Path, fingerprint: str) -> str:
+    """Why the stored result at `path`, whose configuration key is not the cell's, will be replaced."""
+    try:
+        old = json.loads(path.read_text())
+        old_fingerprint = str(old.get("data_fingerprint", ""))
+    except (OSError, ValueError, AttributeError):
+        return "replaces an unreadable result file"
+    if old_fingerprint != fingerprint:
+        return (f"replaces a result made from other data (fingerprint {old_fingerprint[:8] or '?'}, "
+                f"this data {fingerprint[:8]})")
+    return "replaces a result of the same data made by other code or options"
 
 
 def result_cap(result: dict) -> int | None:
@@ -430,7 +446,7 @@ def describe(plans: list[Plan], workers: int) -> str:
         state = {True: "done", False: "to run", None: "result exists (data not made yet, so not checked)"}[p.done]
         if p.running:
             state = f"running in another process ({p.running})"
-        state += resume_state(p)
+        state += resume_state(p) + (f"; {p.replaces}" if p.replaces else "")
         if p.done is not False:
             est = ""
         elif p.estimate_s is not None:
@@ -614,6 +630,9 @@ def run_sweep(sweep: Sweep, dry_run: bool = False, progress: bool = True) -> lis
     print(f"sweep: {len(plans)} cells, {len(plans) - len(todo)} already done, {len(todo)} to run "
           f"({sweep.executor} executor, {sweep.workers} worker{'s' if sweep.workers > 1 else ''}); "
           f"logs in {sweep.log_dir}/", flush=True)
+    for p in todo:
+        if p.replaces:
+            print(f"sweep: {p.path}: {p.replaces}", flush=True)
     if not todo:
         return []
     prepare_indexes(todo, out, sweep.n_boot, progress=progress)

@@ -138,3 +138,11 @@ def test_ci_and_tox_install_the_tested_torch_with_the_project():
     ci = [s.strip() for s in (ROOT / ".ci" / "run").read_text().splitlines() if "pip install" in s]
     assert ci and all(f"torch=={TESTED_TORCH}" in s and "-e '.[dev]'" in s for s in ci), ci
     assert f"deps = torch=={TESTED_TORCH}" in (ROOT / "tox.ini").read_text()
+
+
+def test_the_pinned_sumo_is_the_one_the_simulator_expects():
+    """pyproject pins the SUMO release the committed sim-us101 world was simulated with."""
+    from benchmark.data.sumo_sim import PINNED_SUMO
+
+    dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert f"eclipse-sumo=={PINNED_SUMO}" in dependencies

@@ -462,3 +462,13 @@ def test_adapter_contract(sim_dir):
     from benchmark.testing import check_adapter
 
     check_adapter(sumo_sim.SimUs101Adapter, sim_dir, options={"minutes": str(MINUTES), "seed": "7"})
+
+
+def test_another_sumo_release_is_warned_about_once(capsys, monkeypatch):
+    monkeypatch.setattr(sumo_sim, "_warned_versions", set())
+    sumo_sim.warn_if_not_pinned(sumo_sim.PINNED_SUMO)
+    assert capsys.readouterr().err == ""
+    sumo_sim.warn_if_not_pinned("1.29.0")
+    sumo_sim.warn_if_not_pinned("1.29.0")
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith(f"bench: warning: SUMO 1.29.0 is not {sumo_sim.PINNED_SUMO}, ") and "eclipse-sumo==1.28.0" in line

@@ -226,3 +226,28 @@ def test_killed_driver_then_rerun_completes_the_grid(serial, tmp_path, capsys):
     assert f"{finished} already done, {4 - finished} to run" in capsys.readouterr().out
     assert_same_results(out, serial / "runs")
     np.testing.assert_equal(len(list(out.glob("*.preds"))), 4)
+
+
+def test_a_stored_result_that_no_longer_counts_is_said_to_be_replaced(serial, tmp_path, capsys, monkeypatch):
+    """A result file of another world (e.g. another SUMO release simulates other traffic) or of
+    other code is not silently overwritten: the dry run and the sweep say why it will be replaced."""
+    import shutil
+
+    out = tmp_path / "runs"
+    shutil.copytree(serial / "runs", out)
+    other_data, other_code = out / "ngsim__cv__deo2018__quick__seed0.json", out / "ngsim__cv__deo2018__quick__seed1.json"
+    fingerprint = json.loads(other_data.read_text())["data_fingerprint"]
+    for path, changes in ((other_data, {"data_fingerprint": "75d893d904a614f6deea"}), (other_code, {})):
+        result = json.loads(path.read_text())
+        result.update(changes, config_key="0" * 16)
+        path.write_text(json.dumps(result))
+    monkeypatch.setenv("BENCH_CACHE", str(serial / "cache"))
+    assert main(["sweep"] + grid_args(serial / "ngsim", out, models="cv") + ["--dry-run"]) == 0
+    listing = capsys.readouterr().out
+    assert (f"seed0.json: to run; replaces a result made from other data (fingerprint 75d893d9, this data "
+            f"{fingerprint[:8]})") in listing
+    assert "seed1.json: to run; replaces a result of the same data made by other code or options" in listing
+    assert main(["sweep"] + grid_args(serial / "ngsim", out, models="cv")) == 0
+    printed = capsys.readouterr().out
+    assert f"sweep: {other_data}: replaces a result made from other data" in printed
+    assert json.loads(other_data.read_text())["data_fingerprint"] == fingerprint

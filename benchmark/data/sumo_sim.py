@@ -83,6 +83,10 @@ NGSIM_COLUMNS = ("Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local
                  "Global_X", "Global_Y", "v_Length", "v_Width", "v_Class", "v_Vel", "v_Acc",
                  "Lane_ID", "Preceding", "Following", "Space_Headway", "Time_Headway")
 INSTALL_HINT = "SUMO is not installed: pip install 'bat-bench[sim]'"
+# The SUMO release pyproject.toml pins: every committed sim-us101 result was measured on the world it
+# simulates, and another release simulates other traffic from the same seed.
+PINNED_SUMO = "1.28.0"
+_warned_versions: set[str] = set()
 
 PERIOD_FILES = ("us101-0750-0805.txt", "us101-0805-0820.txt", "us101-0820-0835.txt")
 EPOCH_MS_0750 = 1118847000000    # 2005-06-15 07:50 PDT (the US-101 collection day), ms since epoch
@@ -233,6 +237,15 @@ def sumo_binaries() -> dict[str, str]:
     if not all(found.values()):
         raise BenchError(INSTALL_HINT)
     return found
+
+
+def warn_if_not_pinned(version: str) -> None:
+    """One warning per process when SUMO is not the pinned release (e.g. a system SUMO on PATH)."""
+    if version != PINNED_SUMO and version not in _warned_versions:
+        _warned_versions.add(version)
+        print(f"bench: warning: SUMO {version} is not {PINNED_SUMO}, the release the committed sim-us101 results "
+              f"were simulated with: its world differs from theirs, so they are not comparable here "
+              f"(pip install eclipse-sumo=={PINNED_SUMO})", file=sys.stderr)
 
 
 def _run(cmd: list[str], what: str) -> str:
@@ -628,6 +641,7 @@ def simulate(out_dir: Path, minutes: float = DEFAULT_MINUTES, seed: int = 0, pro
     plan = periods(minutes, world)
     binaries = sumo_binaries()
     version = sumo_version(binaries["sumo"])
+    warn_if_not_pinned(version)
     departures = sample_departures(plan, np.random.default_rng(seed), world)
     with tempfile.TemporaryDirectory(prefix="sumo-us101-") as tmp:
         work = Path(tmp)
@@ -759,6 +773,7 @@ class SimUs101Adapter(DatasetAdapter):
     def _ensure_simulated(self, data_dir, options, progress: bool) -> Path:
         minutes, seed, _ = self.parse_options(options)
         version = sumo_version(sumo_binaries()["sumo"])
+        warn_if_not_pinned(version)
         directory = self._directory(data_dir, options)
         meta_path = directory / "meta.json"
         if meta_path.is_file() and data_dir is None and _read_meta(meta_path, strict=False) is None:
