@@ -37,13 +37,13 @@ import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
 from baselines.immkf_road import lane_keeping_forecast, lane_targets, parse_options, subsample
+from baselines.spread import residual_spread, single_track_prediction
 from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet
 from benchmark.errors import BenchError
 
 SUBSTEPS = 4
 MIN_GAP_M = 0.1
 MAX_BRAKE_MS2 = 9.0
-MIN_SIGMA_M = 1e-3
 
 
 @dataclass(frozen=True)
@@ -71,21 +71,27 @@ LAT_TAU_BOUNDS = (0.2, 30.0)
 
 # ----------------------------------------------------------------------------- batch inputs
 
-def same_lane_leader(batch: Batch, protocol) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(has (B,) bool, gap (B,) m, speed (B,) m/s) of the nearest neighbour ahead in the ego's column."""
+def leader_track(batch: Batch, protocol) -> tuple[np.ndarray, np.ndarray]:
+    """(has (B,) bool, track (B, H, 2) m): the nearest neighbour ahead (dy > 0 at t) in the ego's
+    grid column and its history, relative to the ego at t (zeros where there is none)."""
     cells = protocol.grid_cells
     middle = protocol.grid_lanes // 2
     slots = np.arange(middle * cells, (middle + 1) * cells)
     nbrs = np.asarray(batch.nbrs[:, slots], dtype=np.float64)            # (B, C, H, 2)
     present = np.asarray(batch.nbr_mask[:, slots])
     dy = nbrs[:, :, -1, 1]
-    ahead = present & (dy > 0)
-    masked = np.where(ahead, dy, np.inf)
+    masked = np.where(present & (dy > 0), dy, np.inf)
     pick = np.argmin(masked, 1)
     rows = np.arange(len(batch))
     has = np.isfinite(masked[rows, pick])
-    gap = np.where(has, masked[rows, pick], np.inf)
-    speed = (nbrs[rows, pick, -1, 1] - nbrs[rows, pick, -2, 1]) / protocol.dt
+    return has, np.where(has[:, None, None], nbrs[rows, pick], 0.0)
+
+
+def same_lane_leader(batch: Batch, protocol) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(has (B,) bool, gap (B,) m, speed (B,) m/s) of the nearest neighbour ahead in the ego's column."""
+    has, track = leader_track(batch, protocol)
+    gap = np.where(has, track[:, -1, 1], np.inf)
+    speed = (track[:, -1, 1] - track[:, -2, 1]) / protocol.dt
     return has, gap, np.where(has, np.maximum(speed, 0.0), 0.0)
 
 
@@ -243,27 +249,13 @@ class IDM(Predictor):
         c0 = lane_targets(lanes, len(batch))[:, 0]
         lat_tau, lat_mse = fit_lat_tau(vx, c0, fut[..., 0], batch.fut_mask, self.dt)
         self.params = replace(params, lat_tau=lat_tau)
-        self._fit_spread(train)
+        self.sigma, self.rho = residual_spread(train, self.mean, self.context.protocol.fut_len, self.name)
         self.fit_report = {"train_samples": len(batch), "leader_fraction": float(has.mean()),
                            "train_lon_mse": lon_mse, "train_lat_mse": lat_mse, "no_leader": self.no_leader,
                            "check_split": "val" if len(val) else "train",
                            "check_lon_mse": {rule: fit[2] for rule, fit in fits.items()},
                            "params_by_rule": {rule: fit[0].to_dict() for rule, fit in fits.items()}}
         return self
-
-    def _fit_spread(self, train: SampleSet) -> None:
-        T = self.context.protocol.fut_len
-        s2, cross, count = np.zeros((T, 2)), np.zeros(T), np.zeros(T)
-        for batch in train.batches(8192):
-            r = np.asarray(batch.fut, dtype=np.float64) - self.mean(batch)
-            m = batch.fut_mask
-            s2 += (r ** 2 * m[..., None]).sum(0)
-            cross += (r[..., 0] * r[..., 1] * m).sum(0)
-            count += m.sum(0)
-        if not count.all():
-            raise BenchError(f"{self.name}: the training split has no sample reaching some future step")
-        self.sigma = np.maximum(np.sqrt(s2 / count[:, None]), MIN_SIGMA_M)
-        self.rho = np.clip(cross / count / (self.sigma[:, 0] * self.sigma[:, 1]), -0.99, 0.99)
 
     def mean(self, batch: Batch) -> np.ndarray:
         return predict_mean(*self.inputs(batch), self.params, self.dt, self.context.protocol.fut_len,
@@ -272,11 +264,7 @@ class IDM(Predictor):
     def predict(self, batch: Batch) -> Prediction:
         if self.params is None:
             raise BenchError(f"{self.name}: predict called before fit or load")
-        n = len(batch)
-        mu = self.mean(batch)[:, None]
-        sigma = np.broadcast_to(self.sigma, (n, 1) + self.sigma.shape).copy()
-        rho = np.broadcast_to(self.rho, (n, 1, len(self.rho))).copy()
-        return Prediction(mu, sigma, rho, np.ones((n, 1)))
+        return single_track_prediction(self.mean(batch), self.sigma, self.rho)
 
     def report(self) -> dict:
         if self.params is None:

@@ -2,7 +2,7 @@
 
 immkf: the batched IMM filter against a per-sample filterpy `IMMEstimator` loop (the filterpy
 oracle is here too; tests/test_immkf.py builds its own, independent one), and the prediction
-rates of immkf, immkf-road and idm on one synthetic batch.
+rates of immkf, immkf-road, idm and newell on one synthetic batch.
 neural: S-LSTM, CS-LSTM and CS-LSTM(M) training and inference samples/s on the same synthetic
 batches; for each, the prefetched training loop on real batches of a generated dataset (share of
 the step spent waiting for data, gather rate alone); CS-LSTM's end-to-end training rate against the
@@ -93,14 +93,16 @@ def _timed(run) -> float:
 
 
 def physics_prediction_figures(n_samples: int = 4000, seed: int = 0, repeats: int = 3) -> list[Figure]:
-    """Prediction samples/s (filter or rollout plus the 25-step forecast) of immkf, immkf-road and idm.
+    """Prediction samples/s (filter or rollout plus the 25-step forecast) of immkf, immkf-road, idm and newell.
 
-    All three predict the same synthetic batch (benchmark.testing.synthetic_batch, 30 % of grid
+    All four predict the same synthetic batch (benchmark.testing.synthetic_batch, 30 % of grid
     cells occupied) with default parameters, best of `repeats`; no fitting is timed.
     """
-    from baselines.idm import IDMParams, predict_mean, same_lane_leader
+    from baselines.idm import IDMParams, leader_track, predict_mean, same_lane_leader
     from baselines.immkf import imm_forecast
     from baselines.immkf_road import RoadParams, forecast, lane_targets
+    from baselines.newell import NewellParams
+    from baselines.newell import predict_mean as newell_mean
     from benchmark.protocol import Protocol
     from benchmark.testing import synthetic_batch
 
@@ -114,9 +116,13 @@ def physics_prediction_figures(n_samples: int = 4000, seed: int = 0, repeats: in
         has, gap, speed = same_lane_leader(batch, protocol)
         predict_mean(hist, has, gap, speed, centres, IDMParams(), protocol.dt, steps)
 
+    def newell():
+        has, track = leader_track(batch, protocol)
+        newell_mean(hist, has, track[..., 1], centres, NewellParams(), protocol.dt, steps)
+
     runs = {"immkf": lambda: imm_forecast(imm_filter(hist, system), system, steps),
             "immkf-road": lambda: forecast(RoadParams(), protocol.dt, hist, lane_targets(centres, n_samples), steps),
-            "idm": idm}
+            "idm": idm, "newell": newell}
     return [Figure(f"{name} prediction ({n_samples} samples, 16 history points, {steps}-step forecast)",
                    n_samples / min(_timed(run) for _ in range(repeats)), "samples/s")
             for name, run in runs.items()]

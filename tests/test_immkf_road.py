@@ -279,5 +279,5 @@ def test_perf_figures_give_prediction_rates_beside_the_immkf():
     from baselines.perf import physics_prediction_figures
 
     figures = physics_prediction_figures(n_samples=64, repeats=1)
-    assert [f.name.split()[0] for f in figures] == ["immkf", "immkf-road", "idm"]
+    assert [f.name.split()[0] for f in figures] == ["immkf", "immkf-road", "idm", "newell"]
     assert all(f.unit == "samples/s" and f.value > 0 for f in figures)

@@ -105,7 +105,7 @@ def test_sweep_file_grids_and_errors(tmp_path):
 def test_committed_converge_sweep_file_reads():
     cells, settings = read_sweep_file(ROOT / "leaderboards" / "sweeps" / "converge.toml")
     got = sorted((c.model, c.seed) for c in cells)
-    assert got == sorted([(m, 0) for m in ("cv", "immkf", "immkf-road", "idm", "slstm", "cslstm-m")]
+    assert got == sorted([(m, 0) for m in ("cv", "immkf", "immkf-road", "idm", "newell", "slstm", "cslstm-m")]
                          + [(m, s) for m in ("cslstm", "bat") for s in (0, 1, 2)])
     assert {(c.dataset, c.protocol, c.profile) for c in cells} == {("sim-us101", "deo2018", "converge")}
     assert settings["out"] == "leaderboards/runs"
