@@ -6,8 +6,8 @@
   costs one torch window step per batch; "bat (first implementation)": the same batches without
   them and `FIRST_IMPLEMENTATION` options, which build the grid graph with numpy inside every
   forward pass. Both carry CS-LSTM's samples/s on the same batches as baseline (ratio = BAT /
-  CS-LSTM). Training figures time network compute (forward, loss, backward, clipping, Adam step)
-  on tensors built before the clock; inference figures time `predict` on numpy batches.
+  CS-LSTM). Both are `benchmark.perf_tools.model_rates`: network compute on tensors built before
+  the clock, and `predict` on numpy batches, each the fastest of three passes after a warm-up pass.
 - "bat scene-graph features build": the one-off build of the per-row scene measures
   (`bat.graph.scene_measures`) of a generated track table, reported apart from training.
 - BAT's prefetched training loop on real batches (`benchmark.perf_tools.pipeline_run`), for the
@@ -25,7 +25,6 @@ import time
 import warnings
 
 import numpy as np
-import torch
 
 from bat import graph
 from bat.model import ROW_FEATURES
@@ -33,7 +32,7 @@ from bat.predictor import BAT, FIRST_IMPLEMENTATION
 from benchmark import registry
 from benchmark.contracts import ArraySampleSet, Batch
 from benchmark.perf import Figure, PerfSettings
-from benchmark.perf_tools import generated_split, make_model, pipeline_figures, pipeline_run, synchronise
+from benchmark.perf_tools import generated_split, make_model, model_rates, pipeline_figures, pipeline_run
 from benchmark.protocol import Protocol
 from benchmark.testing import synthetic_batch
 
@@ -56,28 +55,6 @@ def batch_measures(batch: Batch, radius_m: float = graph.DEFAULT_RADIUS_M) -> np
     return measures.transpose(0, 2, 1, 3).astype(np.float32)
 
 
-def throughput(model, batches: list[Batch]) -> tuple[float, float]:
-    """(training, inference) samples/s of a built `model` over `batches` (one untimed warm-up each)."""
-    from benchmark.training import TensorBatch
-
-    hp = model.settings()
-    optimizer = torch.optim.Adam(model.network.parameters(), lr=hp["lr"])
-    tensors = [TensorBatch.from_batch(b, model.device) for b in batches]
-    n = sum(len(b) for b in batches)
-    model.network.train()
-    model.train_step(tensors[0], optimizer, "nll", hp["grad_clip"])
-    started = time.perf_counter()
-    for inputs in tensors:
-        model.train_step(inputs, optimizer, "nll", hp["grad_clip"])
-    synchronise(model.device)
-    train = n / (time.perf_counter() - started)
-    model.predict(batches[0])
-    started = time.perf_counter()
-    for batch in batches:
-        model.predict(batch)
-    return train, n / (time.perf_counter() - started)
-
-
 def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
                      protocol: Protocol | None = None) -> list[Figure]:
     """"bat training" / "bat inference" and the first implementation's, beside CS-LSTM's (same batches)."""
@@ -94,7 +71,7 @@ def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
         batches = list(ArraySampleSet(batch).batches(model.settings()["batch_size"]))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            rates[label] = throughput(model, batches)
+            rates[label] = model_rates(model, batches)
     note = load_note()
     figures = []
     for label, _, _, _ in runs:

@@ -61,23 +61,35 @@ def neural_perf_figures(model_classes, n_samples: int = 1024, seed: int = 0, pro
 
 def _throughput(model: TorchPredictor, data) -> tuple[float, float]:
     """(training, inference) samples per second of one model over every batch of `data`."""
+    return model_rates(model, list(data.batches(model.settings()["batch_size"])))
+
+
+def model_rates(model: TorchPredictor, batches: list, repeats: int = 3) -> tuple[float, float]:
+    """(training, inference) samples/s of a built `model` over `batches` (numpy Batches).
+
+    Training times network compute (forward, loss, backward, clipping, optimiser step) on tensors
+    built before the clock; inference times `predict`. Each is one untimed pass over every batch
+    (allocator, thread pool and caches warm), then the fastest of `repeats` timed passes: a
+    single short pass after one warm-up step moved by a quarter between idle runs."""
     hp = model.settings()
     optimizer = torch.optim.Adam(model.network.parameters(), lr=hp["lr"])
-    batches = list(data.batches(hp["batch_size"]))
     tensors = [TensorBatch.from_batch(b, model.device) for b in batches]
+    n = sum(len(b) for b in batches)
     model.network.train()
-    model.train_step(tensors[0], optimizer, "nll", hp["grad_clip"])        # warm-up, not timed
-    started = time.perf_counter()
-    for inputs in tensors:
-        model.train_step(inputs, optimizer, "nll", hp["grad_clip"])
-    synchronise(model.device)
-    train_seconds = time.perf_counter() - started
-    model.predict(batches[0])                                               # warm-up, not timed
-    started = time.perf_counter()
-    for batch in batches:
-        model.predict(batch)
-    infer_seconds = time.perf_counter() - started
-    return len(data) / train_seconds, len(data) / infer_seconds
+
+    def train_pass():
+        for inputs in tensors:
+            model.train_step(inputs, optimizer, "nll", hp["grad_clip"])
+        synchronise(model.device)
+
+    def predict_pass():
+        for batch in batches:
+            model.predict(batch)
+
+    train_pass()
+    train_seconds = best_time(train_pass, repeats)
+    predict_pass()
+    return n / train_seconds, n / best_time(predict_pass, repeats)
 
 
 def synchronise(device: torch.device) -> None:
