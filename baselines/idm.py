@@ -37,8 +37,8 @@ import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
 from baselines.immkf_road import lane_keeping_forecast, lane_targets, parse_options, subsample
-from baselines.spread import residual_spread, single_track_prediction
-from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet
+from baselines.spread import SingleTrackPredictor
+from benchmark.contracts import Batch, FitContext, SampleSet
 from benchmark.errors import BenchError
 
 SUBSTEPS = 4
@@ -195,7 +195,7 @@ OPTION_TYPES = {"fit_samples": int, "max_evals": int, "no_leader": str}
 NO_LEADER_RULES = ("idm", "cv")
 
 
-class IDM(Predictor):
+class IDM(SingleTrackPredictor):
     """IDM behind the same-lane leader (CV leader), lane keeping laterally, spread fitted per step."""
 
     name = "idm"
@@ -211,14 +211,6 @@ class IDM(Predictor):
             raise BenchError(f"{self.name}: option no_leader={self.settings['no_leader']}: expected one of "
                              f"{', '.join(NO_LEADER_RULES)}")
         self.no_leader = "idm"
-        self.params: IDMParams | None = None
-        self.sigma = None
-        self.rho = None
-        self.fit_report: dict = {}
-
-    @property
-    def dt(self) -> float:
-        return float(self.context.protocol.dt)
 
     def inputs(self, batch: Batch):
         has, gap, speed = same_lane_leader(batch, self.context.protocol)
@@ -249,7 +241,7 @@ class IDM(Predictor):
         c0 = lane_targets(lanes, len(batch))[:, 0]
         lat_tau, lat_mse = fit_lat_tau(vx, c0, fut[..., 0], batch.fut_mask, self.dt)
         self.params = replace(params, lat_tau=lat_tau)
-        self.sigma, self.rho = residual_spread(train, self.mean, self.context.protocol.fut_len, self.name)
+        self.fit_spread(train)
         self.fit_report = {"train_samples": len(batch), "leader_fraction": float(has.mean()),
                            "train_lon_mse": lon_mse, "train_lat_mse": lat_mse, "no_leader": self.no_leader,
                            "check_split": "val" if len(val) else "train",
@@ -261,11 +253,6 @@ class IDM(Predictor):
         return predict_mean(*self.inputs(batch), self.params, self.dt, self.context.protocol.fut_len,
                             self.no_leader)
 
-    def predict(self, batch: Batch) -> Prediction:
-        if self.params is None:
-            raise BenchError(f"{self.name}: predict called before fit or load")
-        return single_track_prediction(self.mean(batch), self.sigma, self.rho)
-
     def report(self) -> dict:
         if self.params is None:
             return {}
@@ -273,14 +260,8 @@ class IDM(Predictor):
                 "sigma_m": self.sigma.tolist(), "rho": self.rho.tolist()}
 
     def get_state(self) -> dict:
-        if self.params is None:
-            raise BenchError(f"{self.name}: nothing to save before fit")
-        return {"params": self.params.to_dict(), "sigma": self.sigma, "rho": self.rho, "dt": self.dt,
-                "no_leader": self.no_leader, "fit_report": dict(self.fit_report)}
+        return self.state(no_leader=self.no_leader)
 
     def set_state(self, state: dict) -> None:
-        if not np.isclose(state["dt"], self.dt):
-            raise BenchError(f"{self.name}: saved for dt = {state['dt']} s, protocol has dt = {self.dt} s")
-        self.params = IDMParams(**state["params"])
-        self.sigma, self.rho, self.no_leader = state["sigma"], state["rho"], state["no_leader"]
-        self.fit_report = dict(state["fit_report"])
+        self.restore(state, IDMParams)
+        self.no_leader = state["no_leader"]

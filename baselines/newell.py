@@ -37,8 +37,8 @@ from scipy.optimize import minimize_scalar
 
 from baselines.idm import ego_speeds, fit_lat_tau, leader_track
 from baselines.immkf_road import lane_keeping_forecast, lane_targets, subsample
-from baselines.spread import residual_spread, single_track_prediction
-from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet
+from baselines.spread import SingleTrackPredictor
+from benchmark.contracts import Batch, FitContext, SampleSet
 from benchmark.errors import BenchError
 from benchmark.options import Option
 
@@ -123,7 +123,7 @@ def fit_follow(ego_step, leader_y, fut_y, fut_mask, dt: float) -> tuple[int, flo
 PROFILE_FIT_SAMPLES = {"quick": 5000, "paper": 20000, "converge": 20000}
 
 
-class Newell(Predictor):
+class Newell(SingleTrackPredictor):
     """Newell's delayed leader trajectory, relaxed from the ego's speed; lane keeping; spread fitted per step."""
 
     name = "newell"
@@ -140,14 +140,6 @@ class Newell(Predictor):
             raise BenchError(f"{self.name}: unknown profile '{context.profile}'; valid: "
                              f"{', '.join(PROFILE_FIT_SAMPLES)}")
         self.fit_samples = int(context.options.get("fit_samples", PROFILE_FIT_SAMPLES[context.profile]))
-        self.params: NewellParams | None = None
-        self.sigma = None
-        self.rho = None
-        self.fit_report: dict = {}
-
-    @property
-    def dt(self) -> float:
-        return float(self.context.protocol.dt)
 
     def inputs(self, batch: Batch):
         has, track = leader_track(batch, self.context.protocol)
@@ -176,17 +168,12 @@ class Newell(Predictor):
         c0 = lane_targets(lanes, len(batch))[:, 0]
         lat_tau, lat_mse = fit_lat_tau(ego_speeds(h, self.dt)[0], c0, fut[..., 0], batch.fut_mask, self.dt)
         self.params = NewellParams(delay_steps=int(k), relax_tau=relax_tau, lat_tau=lat_tau)
-        self.sigma, self.rho = residual_spread(train, self.mean, self.context.protocol.fut_len, self.name)
+        self.fit_spread(train)
         self.fit_report = dict(report, train_lat_mse=lat_mse)
         return self
 
     def mean(self, batch: Batch) -> np.ndarray:
         return predict_mean(*self.inputs(batch), self.params, self.dt, self.context.protocol.fut_len)
-
-    def predict(self, batch: Batch) -> Prediction:
-        if self.params is None:
-            raise BenchError(f"{self.name}: predict called before fit or load")
-        return single_track_prediction(self.mean(batch), self.sigma, self.rho)
 
     def report(self) -> dict:
         if self.params is None:
@@ -195,13 +182,7 @@ class Newell(Predictor):
                 "fit": dict(self.fit_report), "sigma_m": self.sigma.tolist(), "rho": self.rho.tolist()}
 
     def get_state(self) -> dict:
-        if self.params is None:
-            raise BenchError(f"{self.name}: nothing to save before fit")
-        return {"params": self.params.to_dict(), "sigma": self.sigma, "rho": self.rho, "dt": self.dt,
-                "fit_report": dict(self.fit_report)}
+        return self.state()
 
     def set_state(self, state: dict) -> None:
-        if not np.isclose(state["dt"], self.dt):
-            raise BenchError(f"{self.name}: saved for dt = {state['dt']} s, protocol has dt = {self.dt} s")
-        self.params = NewellParams(**state["params"])
-        self.sigma, self.rho, self.fit_report = state["sigma"], state["rho"], dict(state["fit_report"])
+        self.restore(state, NewellParams)

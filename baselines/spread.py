@@ -1,4 +1,5 @@
-"""The Gaussian spread of a deterministic forecast, fitted per future step on its training residuals.
+"""The Gaussian spread of a deterministic forecast, fitted per future step on its training residuals,
+and the base class of the one-track physics predictors.
 
 Shared by the physics predictors that forecast one track (`idm`, `newell`): the standard deviations
 and correlation of truth - forecast over the observed training steps, as moments about zero (the
@@ -11,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from benchmark.contracts import Batch, Prediction, SampleSet
+from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet
 from benchmark.errors import BenchError
 
 MIN_SIGMA_M = 1e-3
@@ -41,3 +42,45 @@ def single_track_prediction(mu: np.ndarray, sigma: np.ndarray, rho: np.ndarray) 
     n = len(mu)
     return Prediction(mu[:, None], np.broadcast_to(sigma, (n, 1) + sigma.shape).copy(),
                       np.broadcast_to(rho, (n, 1, len(rho))).copy(), np.ones((n, 1)))
+
+
+class SingleTrackPredictor(Predictor):
+    """The shared parts of a physics predictor that forecasts one track with a fitted per-step spread.
+
+    A subclass implements `mean(batch)` -> (B, T, 2) metres, sets `self.params` (a dataclass with
+    `to_dict`) in `fit` and then calls `fit_spread`; `state` / `restore` carry what every such
+    model saves."""
+
+    def __init__(self, context: FitContext):
+        super().__init__(context)
+        self.params = None
+        self.sigma = None
+        self.rho = None
+        self.fit_report: dict = {}
+
+    @property
+    def dt(self) -> float:
+        return float(self.context.protocol.dt)
+
+    def mean(self, batch: Batch) -> np.ndarray:
+        raise NotImplementedError
+
+    def fit_spread(self, train: SampleSet) -> None:
+        self.sigma, self.rho = residual_spread(train, self.mean, self.context.protocol.fut_len, self.name)
+
+    def predict(self, batch: Batch) -> Prediction:
+        if self.params is None:
+            raise BenchError(f"{self.name}: predict called before fit or load")
+        return single_track_prediction(self.mean(batch), self.sigma, self.rho)
+
+    def state(self, **extra) -> dict:
+        if self.params is None:
+            raise BenchError(f"{self.name}: nothing to save before fit")
+        return {"params": self.params.to_dict(), "sigma": self.sigma, "rho": self.rho, "dt": self.dt,
+                "fit_report": dict(self.fit_report), **extra}
+
+    def restore(self, state: dict, params_class) -> None:
+        if not np.isclose(state["dt"], self.dt):
+            raise BenchError(f"{self.name}: saved for dt = {state['dt']} s, protocol has dt = {self.dt} s")
+        self.params = params_class(**state["params"])
+        self.sigma, self.rho, self.fit_report = state["sigma"], state["rho"], dict(state["fit_report"])
