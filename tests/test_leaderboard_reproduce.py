@@ -2,7 +2,7 @@
 
 The configuration key holds the code's identity (NUMERICS_VERSION, the model's and the adapter's
 `version`), so a result is reused only if the current code would produce it. The committed results
-that are cheap to recompute (the filter baselines on datasets read from files) are recomputed here
+that are cheap to recompute (cv, the IMM-KF, idm and newell on datasets read from files) are recomputed here
 and compared number by number; the others are listed as not checked, with the reason.
 BENCH_REPRODUCE=1 also recomputes those whose committed run took longer than CHEAP_SECONDS (the
 CommonRoad IMM-KF fit: 30 s on an idle 2-core machine, minutes on a shared one).
@@ -21,7 +21,7 @@ from benchmark.runner import RunConfig, run
 
 ROOT = Path(__file__).resolve().parent.parent
 RUNS = ROOT / "leaderboards" / "runs"
-CHEAP_MODELS = ("cv", "immkf")
+CHEAP_MODELS = ("cv", "immkf", "idm", "newell")
 CHEAP_SECONDS = 10          # committed train + eval time up to which a result is recomputed by default
 COMPARED = ("n", "rmse_m", "nll", "min_ade_m", "min_fde_m")
 
