@@ -125,3 +125,14 @@ def test_unknown_option_and_bad_value_are_refused():
         Newell.check_options({"fit_samples": "0"})
     with pytest.raises(BenchError, match="no_leader"):
         Newell.check_options({"no_leader": "cv"})
+
+
+def test_without_any_leader_in_training_it_warns_and_keeps_constant_velocity():
+    batch = synthetic_batch(60, PROTOCOL, seed=4, neighbour_rate=0.0)
+    model = Newell(FitContext(PROTOCOL, options={"fit_samples": 60}))
+    with pytest.warns(UserWarning, match="no training sample has a visible leader"):
+        model.fit(ArraySampleSet(batch), ArraySampleSet(batch))
+    assert not model.report()["fit"]["fitted_follow"]
+    mu = model.predict(ArraySampleSet(batch).gather(np.arange(5))).mu[:, 0, :, 1]
+    hist = batch.hist[:5].astype(np.float64)
+    np.testing.assert_allclose(mu, (hist[:, -1, 1] - hist[:, -2, 1])[:, None] * np.arange(1, T + 1), atol=1e-9)
