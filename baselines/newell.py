@@ -80,19 +80,32 @@ def relaxation_weights(relax_tau: float, dt: float, steps: int) -> np.ndarray:
     return 1.0 - np.exp(-np.arange(1, steps + 1) * dt / relax_tau)
 
 
+def last_step(hist: np.ndarray) -> np.ndarray:
+    """(B,) the ego's longitudinal displacement over its last history interval, metres (float64)."""
+    h = np.asarray(hist, dtype=np.float64)
+    return h[:, -1, 1] - h[:, -2, 1]
+
+
+def relaxed_positions(ego_step: np.ndarray, has: np.ndarray, lead: np.ndarray, relax_tau: float,
+                      dt: float) -> np.ndarray:
+    """(B, T) positions from y = 0 relaxing from ego_step (B,) m per step toward the leader's delayed
+    steps lead (B, T) (`leader_steps`) where has (B,) is set, constant velocity elsewhere."""
+    ego = np.asarray(ego_step, dtype=np.float64)[:, None]
+    w = relaxation_weights(relax_tau, dt, lead.shape[1])[None]
+    follow = w * lead + (1.0 - w) * ego
+    return np.cumsum(np.where(has[:, None], follow, ego), 1)
+
+
 def longitudinal_forecast(ego_step: np.ndarray, has: np.ndarray, leader_y: np.ndarray, delay_steps: int,
                           relax_tau: float, dt: float, steps: int) -> np.ndarray:
     """(B, T) ego longitudinal positions from y = 0; ego_step (B,) m per window step at t, has (B,) bool."""
-    ego = np.asarray(ego_step, dtype=np.float64)[:, None]
-    w = relaxation_weights(relax_tau, dt, steps)[None]
-    follow = w * leader_steps(leader_y, delay_steps, steps) + (1.0 - w) * ego
-    return np.cumsum(np.where(has[:, None], follow, ego), 1)
+    return relaxed_positions(ego_step, has, leader_steps(leader_y, delay_steps, steps), relax_tau, dt)
 
 
 def predict_mean(hist, has, leader_y, lane_centres, p: NewellParams, dt: float, steps: int) -> np.ndarray:
     """(B, T, 2) mean future positions relative to the ego at t."""
     h = np.asarray(hist, dtype=np.float64)
-    lon = longitudinal_forecast(h[:, -1, 1] - h[:, -2, 1], has, leader_y, p.delay_steps, p.relax_tau, dt, steps)
+    lon = longitudinal_forecast(last_step(h), has, leader_y, p.delay_steps, p.relax_tau, dt, steps)
     vx = ego_speeds(h, dt)[0]
     c0 = lane_targets(lane_centres, len(h))[:, 0]
     return np.stack([lane_keeping_forecast(c0, vx, p.lat_tau, dt, steps), lon], -1)
@@ -107,8 +120,10 @@ def fit_follow(ego_step, leader_y, fut_y, fut_mask, dt: float) -> tuple[int, flo
     has = np.ones(len(ego_step), dtype=bool)
     by_delay = {}
     for k in range(1, leader_y.shape[1]):
-        def loss(log_tau, k=k):
-            pred = longitudinal_forecast(ego_step, has, leader_y, k, float(np.exp(log_tau)), dt, steps)
+        lead = leader_steps(leader_y, k, steps)                      # fixed while relax_tau is searched
+
+        def loss(log_tau, lead=lead):
+            pred = relaxed_positions(ego_step, has, lead, float(np.exp(log_tau)), dt)
             return float(((pred - fut_y) ** 2)[fut_mask].mean())
 
         result = minimize_scalar(loss, bounds=tuple(np.log(RELAX_TAU_BOUNDS)), method="bounded",
@@ -155,7 +170,7 @@ class Newell(SingleTrackPredictor):
         report = {"train_samples": len(batch), "leader_fraction": float(has.mean())}
         follow = has & batch.fut_mask.any(1)
         if follow.any():
-            k, relax_tau, lon_mse, by_delay = fit_follow(h[follow, -1, 1] - h[follow, -2, 1], leader_y[follow],
+            k, relax_tau, lon_mse, by_delay = fit_follow(last_step(h[follow]), leader_y[follow],
                                                          fut[follow, :, 1], batch.fut_mask[follow], self.dt)
             report.update(train_lon_mse_with_leader=lon_mse,
                           by_delay={f"{d * self.dt:.1f} s": {"relax_tau": t, "lon_mse": m}
