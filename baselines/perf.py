@@ -6,7 +6,8 @@ rates of immkf, immkf-road, idm and newell on one synthetic batch.
 neural: S-LSTM, CS-LSTM and CS-LSTM(M) training and inference samples/s on the same synthetic
 batches; for each, the prefetched training loop on real batches of a generated dataset (share of
 the step spent waiting for data, gather rate alone); CS-LSTM's end-to-end training rate against the
-reference implementation's (a stated constant, see REFERENCE_CSLSTM_TRAIN_RATE).
+reference implementation's (a stated constant, see REFERENCE_CSLSTM_TRAIN_RATE) and, measured on
+the same machine, against the same step fed by a per-sample loader in the reference's style.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import time
 import numpy as np
 
 from baselines.immkf import STATE_DIM, IMMParams, IMMSystem, build_system, imm_filter
+from baselines.per_sample_loader import (REFERENCE_WORKERS, per_sample_loading_rate,
+                                         per_sample_training_rate)
 from benchmark.perf import Figure, PerfSettings
 
 # The reference CS-LSTM code (Deo & Trivedi 2018) with its own per-sample `Dataset` loader and
@@ -161,4 +164,46 @@ def neural_perf(settings: PerfSettings, n_batches: int = 30) -> list[Figure]:
                                   f"quick-profile batches of {label})", rate, "samples/s",
                                   baseline=REFERENCE_CSLSTM_TRAIN_RATE, ratio=rate / REFERENCE_CSLSTM_TRAIN_RATE,
                                   note=f"baseline: {REFERENCE_SOURCE}; goal ratio >= 1.5"))
+            figures += per_sample_figures(CSLSTM, data, label, 2 * n_batches, settings.seed, settings.device)
     return figures
+
+
+def per_sample_figures(cls, data, label: str, n_batches: int = 30, seed: int = 0, device: str = "cpu",
+                       repeats: int = 3, worker_counts: tuple = (0, 2, REFERENCE_WORKERS)) -> list[Figure]:
+    """`cls`'s end-to-end training fed by our gather (prefetch thread) against the same network step
+    fed by a per-sample loader in the reference code's style (`baselines.per_sample_loader`), both
+    measured here, the fastest of `repeats` interleaved passes each: against the per-sample loader
+    with the reference's worker count (when among `worker_counts`), and at its fastest worker count
+    on this machine (the comparison most in the reference's favour). Also the per-sample loading
+    rate alone."""
+    from benchmark.perf_tools import make_model, training_pipeline
+
+    model = make_model(cls, data.protocol, device, seed)
+    batch_size = model.settings()["batch_size"]
+    ours, per_worker = 0.0, dict.fromkeys(worker_counts, 0.0)
+    for _ in range(repeats):                   # interleaved, so a slow spell of the machine hits both
+        ours = max(ours, _rate(training_pipeline(model, data, n_batches, seed)))
+        for w in worker_counts:
+            per_worker[w] = max(per_worker[w], per_sample_training_rate(model, data, n_batches, seed, w))
+    best = max(per_worker, key=per_worker.get)
+    loading = max(per_sample_loading_rate(data, batch_size, n_batches, seed) for _ in range(repeats))
+    tried = ", ".join(f"{w} workers {r:.0f}" for w, r in per_worker.items())
+    what = f"same network step, same machine, {label}"
+    figures = []
+    if REFERENCE_WORKERS in per_worker:
+        own = per_worker[REFERENCE_WORKERS]
+        figures.append(Figure(f"{cls.name} end-to-end training vs a per-sample loader as the reference runs it "
+                              f"({REFERENCE_WORKERS} DataLoader workers; {what})", ours, "samples/s",
+                              baseline=own, ratio=ours / own, note="goal ratio >= 1.5"))
+    figures += [
+        Figure(f"{cls.name} end-to-end training vs a per-sample loader in the reference's style at its fastest "
+               f"worker count ({what})", ours, "samples/s", baseline=per_worker[best], ratio=ours / per_worker[best],
+               note=f"baseline: {best} DataLoader workers, the fastest of: {tried} samples/s"),
+        Figure(f"per-sample loader alone, in the reference's style (one process, {label})", loading, "samples/s",
+               note="each sample scans its tracks for frame t and builds its tensors one by one"),
+    ]
+    return figures
+
+
+def _rate(run: dict) -> float:
+    return run["samples"] / run["seconds"]
