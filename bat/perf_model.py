@@ -6,14 +6,15 @@
   costs one torch window step per batch; "bat (first implementation)": the same batches without
   them and `FIRST_IMPLEMENTATION` options, which build the grid graph with numpy inside every
   forward pass. Both carry CS-LSTM's samples/s on the same batches as baseline (ratio = BAT /
-  CS-LSTM). Both are `benchmark.perf_tools.model_rates`: network compute on tensors built before
+  CS-LSTM); "bat inference vs cslstm-m" compares the prediction with CS-LSTM(M)'s, which decodes
+  the same six maneuver modes (CS-LSTM decodes one). All are `benchmark.perf_tools.model_rates`: network compute on tensors built before
   the clock, and `predict` on numpy batches, each the fastest of three passes after a warm-up pass.
 - "bat scene-graph features build": the one-off build of the per-row scene measures
   (`bat.graph.scene_measures`) of a generated track table, reported apart from training.
 - BAT's prefetched training loop on real batches (`benchmark.perf_tools.pipeline_run`), for the
   paper's BAT and the first implementation.
 
-CS-LSTM is loaded through the model registry (`cslstm`), so this package does not import the
+CS-LSTM is loaded through the model registry (`cslstm`, `cslstm-m`), so this package does not import the
 baselines; without it registered, BAT's figures come without a comparison. Every figure's note
 says when the machine was loaded (1-minute load average above its core count).
 """
@@ -37,6 +38,7 @@ from benchmark.protocol import Protocol
 from benchmark.testing import synthetic_batch
 
 COMPARED_WITH = "cslstm"
+SAME_MODES = "cslstm-m"      # CS-LSTM(M): a mixture over the same six maneuver modes as BAT's
 FIRST = "bat (first implementation)"
 
 
@@ -63,8 +65,9 @@ def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
     data.row_features = {ROW_FEATURES: batch_measures(data)}
     plain = Batch(**{**data.__dict__, "row_features": {}})
     runs = [("bat", BAT, {}, data), (FIRST, BAT, FIRST_IMPLEMENTATION, plain)]
-    if COMPARED_WITH in registry.names("model"):
-        runs.append((COMPARED_WITH, registry.model(COMPARED_WITH), {}, plain))
+    for other in (COMPARED_WITH, SAME_MODES):
+        if other in registry.names("model"):
+            runs.append((other, registry.model(other), {}, plain))
     rates = {}
     for label, cls, options, batch in runs:
         model = make_model(cls, protocol, device, seed, options)
@@ -75,6 +78,8 @@ def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
     note = load_note()
     figures = []
     for label, _, _, _ in runs:
+        if label == SAME_MODES:
+            continue
         for i, what in enumerate(("training", "inference")):
             value = rates[label][i]
             if label != COMPARED_WITH and COMPARED_WITH in rates:
@@ -84,6 +89,12 @@ def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
                                       note="; ".join(filter(None, [detail, note]))))
             else:
                 figures.append(Figure(f"{label} {what}", value, "samples/s", note=note))
+    if SAME_MODES in rates:
+        value, base = rates["bat"][1], rates[SAME_MODES][1]
+        figures.append(Figure(f"bat inference vs {SAME_MODES} (both decode all six maneuver modes)", value,
+                              "samples/s", baseline=base, ratio=value / base,
+                              note="; ".join(filter(None, [f"baseline: {SAME_MODES} inference, same {n_samples} "
+                                                           "synthetic samples", note]))))
     return figures
 
 

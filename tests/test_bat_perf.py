@@ -12,6 +12,9 @@ def test_bat_perf_figures_compare_both_bats_with_cslstm_on_the_same_batches():
         assert fig.unit == "samples/s" and fig.value > 0 and fig.baseline > 0
         assert fig.ratio == fig.value / fig.baseline and "baseline: cslstm" in fig.note
     assert "cslstm training" in figures
+    same = figures["bat inference vs cslstm-m (both decode all six maneuver modes)"]
+    assert same.value == figures["bat inference"].value and same.ratio == same.value / same.baseline
+    assert "baseline: cslstm-m inference" in same.note
     assert "bat" in groups()
 
 
