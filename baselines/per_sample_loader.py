@@ -40,10 +40,10 @@ def per_track_tables(split) -> tuple[list[np.ndarray], np.ndarray]:
     tr, ix = split.tracks, split.index
     if split.protocol.frame == "ego-heading":
         raise BenchError("the per-sample loader builds road-frame batches only (protocol frame 'road')")
-    first = np.flatnonzero(np.r_[True, (tr.recording[1:] != tr.recording[:-1]) | (tr.vehicle[1:] != tr.vehicle[:-1])])
-    ends = np.r_[first[1:], len(tr.frame)]
-    track_of_row = np.repeat(np.arange(1, len(first) + 1), ends - first)
-    tracks = [np.column_stack([tr.frame[a:b].astype(np.float64), tr.pos[a:b]]) for a, b in zip(first, ends)]
+    first = np.unique(tr.start)                                  # the first row of each track
+    track_of_row = np.searchsorted(first, tr.start) + 1
+    tracks = [np.column_stack([tr.frame[a:b + 1].astype(np.float64), tr.pos[a:b + 1]])
+              for a, b in zip(first, tr.end[first])]
     s = split.positions
     nbr = np.asarray(ix.nbr_rows[s], dtype=np.int64)
     grid = np.where(nbr >= 0, track_of_row[np.maximum(nbr, 0)], 0)
