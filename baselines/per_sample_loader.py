@@ -115,9 +115,9 @@ class PerSampleDataset(Dataset):
 
 
 def per_sample_batches(split, batch_size: int, seed: int, workers: int):
-    """An iterator over shuffled `TensorBatch`es of `split` from a `DataLoader` of `PerSampleDataset`
-    with `workers` processes (started here)."""
-    data = PerSampleDataset.of_split(split)
+    """An iterator over shuffled `TensorBatch`es of `split` (a `WindowedSplit`, or a
+    `PerSampleDataset` already built from one) from a `DataLoader` with `workers` processes."""
+    data = split if isinstance(split, PerSampleDataset) else PerSampleDataset.of_split(split)
     with warnings.catch_warnings():     # more workers than cores is the reference's own setting, on purpose
         warnings.filterwarnings("ignore", message="This DataLoader will create")
         return iter(DataLoader(data, batch_size=batch_size, shuffle=True, num_workers=workers,

@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from baselines.immkf import STATE_DIM, IMMParams, IMMSystem, build_system, imm_filter
-from baselines.per_sample_loader import (REFERENCE_WORKERS, per_sample_loading_rate,
+from baselines.per_sample_loader import (REFERENCE_WORKERS, PerSampleDataset, per_sample_loading_rate,
                                          per_sample_training_rate)
 from benchmark.perf import Figure, PerfSettings
 
@@ -180,13 +180,14 @@ def per_sample_figures(cls, data, label: str, n_batches: int = 30, seed: int = 0
 
     model = make_model(cls, data.protocol, device, seed)
     batch_size = model.settings()["batch_size"]
+    tables = PerSampleDataset.of_split(data)        # built once, outside every timed pass
     ours, per_worker = 0.0, dict.fromkeys(worker_counts, 0.0)
     for _ in range(repeats):                   # interleaved, so a slow spell of the machine hits both
         ours = max(ours, _rate(training_pipeline(model, data, n_batches, seed)))
         for w in worker_counts:
-            per_worker[w] = max(per_worker[w], per_sample_training_rate(model, data, n_batches, seed, w))
+            per_worker[w] = max(per_worker[w], per_sample_training_rate(model, tables, n_batches, seed, w))
     best = max(per_worker, key=per_worker.get)
-    loading = max(per_sample_loading_rate(data, batch_size, n_batches, seed) for _ in range(repeats))
+    loading = max(per_sample_loading_rate(tables, batch_size, n_batches, seed) for _ in range(repeats))
     tried = ", ".join(f"{w} workers {r:.0f}" for w, r in per_worker.items())
     what = f"same network step, same machine, {label}"
     figures = []
