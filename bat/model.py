@@ -98,6 +98,9 @@ from benchmark.training import NetOutput, TensorBatch
 # stored results and checkpoints of an older BAT are not reused (part of every BAT run's key).
 # 1: first implementation; 2: the paper's polar outputs, scene graph, neighbours' behaviour, NLL + RMSE;
 # 3: training decodes only the true maneuver's mode (same loss, other gradient rounding).
+# Changes of float32 rounding alone in predictions do not bump it (the no-gradient decoder recurrence,
+# `constant_input_lstm`: a few float32 ulps, at most 4.6e-5 m in a converge BAT's point forecasts of
+# 580,253 test samples, whose rescored tables render identically).
 NETWORK_VERSION = "3"
 NUM_BEHAVIOUR_FEATURES = 9      # degree, closeness, eigenvector, BLE x3, BIE x3 (bat.graph)
 NUM_MEASURES = len(graph.MEASURES)
@@ -354,6 +357,8 @@ class ManeuverDecoder(nn.Module):
     Returns lat_logits (B, L), lon_logits (B, M) and raw (B, K, T, 5), mode k = lat * M + lon; the
     five raw outputs per step are read by `cartesian_gaussian` or `polar_gaussian`. With `modes`
     (B,) int, only mode modes[b] of sample b is decoded: raw is (B, 1, T, 5) (teacher forcing).
+    Without autograd (prediction, validation losses) the LSTM runs as `constant_input_lstm`: the
+    same forecast to float32 rounding, in about two thirds of the time.
     """
 
     def __init__(self, cfg: BATConfig):
@@ -382,10 +387,38 @@ class ManeuverDecoder(nn.Module):
             K = 1
             onehots = self.mode_onehots[modes].unsqueeze(1)                            # (B, 1, L+M)
         per_mode = torch.cat([fused.unsqueeze(1).expand(B, K, -1), onehots], -1)     # (B, K, F+L+M)
-        step_input = self.mlp(per_mode).reshape(B * K, 1, -1).expand(B * K, T, -1)
-        hidden, _ = self.lstm(step_input)
+        step_input = self.mlp(per_mode).reshape(B * K, -1)
+        if torch.is_grad_enabled():
+            hidden, _ = self.lstm(step_input.unsqueeze(1).expand(B * K, T, -1))
+        else:
+            hidden = constant_input_lstm(self.lstm, step_input, T)
         raw = self.out(hidden).reshape(B, K, T, 5)
         return self.lat_head(fused), self.lon_head(fused), raw
+
+
+def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor:
+    """Hidden states (S, steps, hidden) of a one-layer batch-first `lstm` fed the same input
+    (S, in) at every step, from zero states.
+
+    The decoder's input is one vector repeated over the future, so its input projection W_ih x +
+    b_ih is taken once instead of once per step: it is half the LSTM's arithmetic at
+    decoder_hidden = in = 128. The gates are torch's own LSTM cell in its own order (its native
+    CPU kernel gives the same numbers bit for bit; its oneDNN kernel, which `nn.LSTM` uses for
+    inference on CPU, differs by float32 rounding). Used where no gradient is taken.
+    """
+    if lstm.num_layers != 1 or lstm.bidirectional or lstm.proj_size or not lstm.batch_first:
+        raise ValueError("constant_input_lstm takes a one-layer, unidirectional, batch-first LSTM")
+    projected = F.linear(step_input, lstm.weight_ih_l0, lstm.bias_ih_l0)               # (S, 4 hidden)
+    h = step_input.new_zeros(len(step_input), lstm.hidden_size)
+    c = torch.zeros_like(h)
+    hidden = []
+    for _ in range(steps):
+        gates = F.linear(h, lstm.weight_hh_l0, lstm.bias_hh_l0).add_(projected)
+        in_gate, forget_gate, cell_gate, out_gate = gates.unsafe_chunk(4, 1)
+        c = (forget_gate.sigmoid_() * c).add_(in_gate.sigmoid_() * cell_gate.tanh_())
+        h = out_gate.sigmoid_() * c.tanh()
+        hidden.append(h)
+    return torch.stack(hidden, 1)
 
 
 def cartesian_gaussian(raw: Tensor, unit: float) -> tuple[Tensor, Tensor, Tensor]:

@@ -15,7 +15,7 @@ import torch
 from scipy.stats import multivariate_normal
 
 from bat import graph
-from bat.model import BATNetwork, to_polar
+from bat.model import BATNetwork, constant_input_lstm, to_polar
 from bat.predictor import BAT, VARIANTS, BATCartesian, BATNoBehaviour, BATNoInteraction, BATNoPriority
 from benchmark.contracts import ArraySampleSet, FitContext
 from benchmark.errors import BenchError
@@ -270,6 +270,40 @@ def test_training_decodes_only_the_true_mode_and_the_loss_is_the_same_bits(cls, 
     k = torch.as_tensor(batch.lat * 2 + batch.lon)
     assert torch.equal(true_mode.mu[:, 0], every_mode.mu[torch.arange(16), k])
     assert torch.equal(train_loss, eval_loss)
+
+
+def test_constant_input_lstm_is_the_lstm_fed_its_input_at_every_step():
+    """The decoder's no-gradient recurrence: the input projection taken once gives torch's LSTM over
+    the input repeated T times, under both of torch's CPU kernels (oneDNN and native)."""
+    torch.manual_seed(0)
+    lstm = torch.nn.LSTM(24, 16, batch_first=True)
+    step_input = torch.randn(40, 24)
+    with torch.no_grad():
+        got = constant_input_lstm(lstm, step_input, 25)
+        default, _ = lstm(step_input.unsqueeze(1).expand(40, 25, 24))
+        with torch.backends.mkldnn.flags(enabled=False):
+            native, _ = lstm(step_input.unsqueeze(1).expand(40, 25, 24))
+    assert got.shape == (40, 25, 16)
+    torch.testing.assert_close(got, default, rtol=0, atol=1e-6)
+    torch.testing.assert_close(got, native, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="one-layer"):
+        constant_input_lstm(torch.nn.LSTM(24, 16, num_layers=2, batch_first=True), step_input, 3)
+
+
+@pytest.mark.parametrize("cls", [BAT, BATCartesian])
+def test_prediction_without_gradients_is_the_gradient_paths_forecast(cls):
+    """Eval mode with and without autograd decodes the same six modes; only the no-gradient path takes
+    the constant-input recurrence, so the two agree to float32 rounding."""
+    model = make_model(cls)
+    inputs = TensorBatch.from_batch(make_batch(16, seed=3), "cpu")
+    model.network.eval()
+    with torch.no_grad():
+        fast = model.network(inputs)
+    with torch.enable_grad():
+        graded = model.network(inputs)
+    assert graded.mu.requires_grad and not fast.mu.requires_grad
+    for name in ("mu", "sigma", "rho", "log_probs"):
+        torch.testing.assert_close(getattr(fast, name), getattr(graded, name).detach(), rtol=1e-5, atol=1e-5)
 
 
 def test_labels_outside_the_classes_are_refused_in_training():
