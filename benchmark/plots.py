@@ -121,6 +121,15 @@ def _legend_below(ax):
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=5, fontsize=8, frameon=False)
 
 
+def distinct_colours(n: int) -> list[tuple]:
+    """n RGBA colours, no two alike up to 20: tab10 for up to 10 lines, else tab20's dark shades
+    first and then its light ones (its neighbours are shades of one hue); repeats beyond 20."""
+    if n <= 10:
+        return [plt.get_cmap("tab10")(i % 10) for i in range(n)]
+    order = list(range(0, 20, 2)) + list(range(1, 20, 2))
+    return [plt.get_cmap("tab20")(order[i % 20]) for i in range(n)]
+
+
 def _step_label(step: int, dt_s: float) -> str:
     return f"{(step + 1) * dt_s:g} s"
 
@@ -141,18 +150,19 @@ def plot_rmse(results: list[dict], out: Path, split: str = "overall") -> list[Pa
     dataset, protocol_name, profile = _one_group(results, "RMSE plot")
     fig, ax = plt.subplots(figsize=(7, 4.5))
     pooled = False
+    lines = []
     for name, cell in sorted(seed_cells(results).items()):
         horizons = np.asarray(cell[0]["horizons_s"], float)
         if len(cell) > 1 and split == "overall":
             rmse, low, high = (np.asarray(v, float) for v in seed_bootstrap(cell))
-            lines = [(f"{name}, mean of {seeds_text([r['seed'] for r in cell])} seeds", rmse, low, high)]
+            lines.append((horizons, f"{name}, mean of {seeds_text([r['seed'] for r in cell])} seeds", rmse, low, high))
             pooled = True
         else:
-            lines = [(f"{name}, seed {r['seed']}" if len(cell) > 1 else name, *_rmse_and_band(r, split))
-                     for r in cell]
-        for text, rmse, low, high in lines:
-            line, = ax.plot(horizons, rmse, marker="o", label=text)
-            ax.fill_between(horizons, low, high, color=line.get_color(), alpha=0.2, lw=0)
+            lines += [(horizons, f"{name}, seed {r['seed']}" if len(cell) > 1 else name, *_rmse_and_band(r, split))
+                      for r in cell]
+    for colour, (horizons, text, rmse, low, high) in zip(distinct_colours(len(lines)), lines):
+        ax.plot(horizons, rmse, marker="o", label=text, color=colour)
+        ax.fill_between(horizons, low, high, color=colour, alpha=0.2, lw=0)
     ax.set(xlabel="prediction horizon (s)", ylabel="RMSE (m)",
            title=f"RMSE against horizon ({split} test set)")
     ax.set_ylim(0, ax.get_ylim()[1] * 1.35)        # headroom: the legend sits above the curves
@@ -178,18 +188,20 @@ def plot_curves(results: list[dict], out: Path) -> list[Path]:
                          "results written before the curves were recorded need a rerun)")
     phases = sorted({c["phase"] for r in trained for c in r["training"]["curve"]}, key=["mse", "nll"].index)
     fig, axes = plt.subplots(1, len(phases), figsize=(5.5 * len(phases), 4.5), squeeze=False)
+    trained.sort(key=lambda r: (label(r), r["seed"]))
+    colours = distinct_colours(len(trained))          # one colour per result in every panel
     for ax, phase in zip(axes[0], phases):
-        for result in sorted(trained, key=lambda r: (label(r), r["seed"])):
+        for colour, result in zip(colours, trained):
             curve = [c for c in result["training"]["curve"] if c["phase"] == phase]
             if not curve:
                 continue
             x = [c.get("step", c.get("epoch")) for c in curve]
             name = f"{label(result)}, seed {result['seed']}"
-            line, = ax.plot(x, [c["val_loss"] for c in curve], label=name)
-            ax.plot(x, [c["train_loss"] for c in curve], ls="--", color=line.get_color(), alpha=0.6)
+            ax.plot(x, [c["val_loss"] for c in curve], label=name, color=colour)
+            ax.plot(x, [c["train_loss"] for c in curve], ls="--", color=colour, alpha=0.6)
             best = result["training"].get("best_step")
             if best in x and phase == curve[-1]["phase"] == result["training"]["curve"][-1]["phase"]:
-                ax.plot([best], [curve[x.index(best)]["val_loss"]], "x", color=line.get_color(), ms=8)
+                ax.plot([best], [curve[x.index(best)]["val_loss"]], "x", color=colour, ms=8)
         unit = "step" if "step" in trained[0]["training"]["curve"][0] else "epoch"
         ax.set(xlabel=f"optimisation {unit}", ylabel=f"{phase} loss", title=f"{phase} phase")
         ax.grid(alpha=0.3)

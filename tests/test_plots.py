@@ -1,5 +1,7 @@
 """Plots on hand-made results and predictions: files written, content driven by the data, errors."""
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
@@ -105,6 +107,23 @@ def test_plot_rmse_differs_with_the_numbers(tmp_path):
     a = plots.plot_rmse([make_result()], tmp_path / "a.png")
     b = plots.plot_rmse([make_result(rmse=(0.5, 1.2, 2.0, 3.0, 8.0))], tmp_path / "b")
     assert a[0].read_bytes() != b[0].read_bytes()
+
+
+@pytest.mark.parametrize("n", [1, 10, 11, 20])
+def test_line_colours_stay_distinct_beyond_ten_models(n):
+    colours = plots.distinct_colours(n)
+    assert len(set(colours)) == n
+    if n <= 10:       # figures of up to ten lines keep matplotlib's default colours
+        default = [matplotlib.colors.to_rgba(c) for c in plt.rcParams["axes.prop_cycle"].by_key()["color"]]
+        assert colours == default[:n]
+
+
+def test_plot_rmse_gives_each_of_twelve_models_its_own_colour(tmp_path, monkeypatch):
+    drawn = []
+    monkeypatch.setattr(plots, "_save", lambda fig, out, caption: drawn.extend(
+        matplotlib.colors.to_rgba(line.get_color()) for line in fig.axes[0].get_lines()))
+    plots.plot_rmse([make_result(f"m{i:02d}") for i in range(12)], tmp_path / "r")
+    assert len(drawn) == 12 and len(set(drawn)) == 12
 
 
 def test_plot_rmse_refuses_mixed_datasets(tmp_path):
