@@ -98,9 +98,10 @@ from benchmark.training import NetOutput, TensorBatch
 # stored results and checkpoints of an older BAT are not reused (part of every BAT run's key).
 # 1: first implementation; 2: the paper's polar outputs, scene graph, neighbours' behaviour, NLL + RMSE;
 # 3: training decodes only the true maneuver's mode (same loss, other gradient rounding).
-# Changes of float32 rounding alone in predictions do not bump it (the no-gradient decoder recurrence,
-# `constant_input_lstm`: a few float32 ulps, at most 4.6e-5 m in a converge BAT's point forecasts of
-# 580,253 test samples, whose rescored tables render identically).
+# Changes of float32 rounding alone in predictions do not bump it: the no-gradient decoder recurrence,
+# `constant_input_lstm`, moved the point forecasts of 580,253 test samples by at most 4.6e-5 m (converge
+# BAT seed 2, first form) and 3.1e-5 m (converge ablation C, current form), and the rescored tables
+# render identically.
 NETWORK_VERSION = "3"
 NUM_BEHAVIOUR_FEATURES = 9      # degree, closeness, eigenvector, BLE x3, BIE x3 (bat.graph)
 NUM_MEASURES = len(graph.MEASURES)
@@ -358,7 +359,7 @@ class ManeuverDecoder(nn.Module):
     five raw outputs per step are read by `cartesian_gaussian` or `polar_gaussian`. With `modes`
     (B,) int, only mode modes[b] of sample b is decoded: raw is (B, 1, T, 5) (teacher forcing).
     Without autograd (prediction, validation losses) the LSTM runs as `constant_input_lstm`: the
-    same forecast to float32 rounding, in about two thirds of the time.
+    same forecast to float32 rounding, in about half the time.
     """
 
     def __init__(self, cfg: BATConfig):
@@ -398,26 +399,32 @@ class ManeuverDecoder(nn.Module):
 
 def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor:
     """Hidden states (S, steps, hidden) of a one-layer batch-first `lstm` fed the same input
-    (S, in) at every step, from zero states.
+    (S, in) at every step, from zero states: `lstm` over the repeated input, to float32 rounding.
 
-    The decoder's input is one vector repeated over the future, so its input projection W_ih x +
-    b_ih is taken once instead of once per step: it is half the LSTM's arithmetic at
-    decoder_hidden = in = 128. The gates are torch's own LSTM cell in its own order (its native
-    CPU kernel gives the same numbers bit for bit; its oneDNN kernel, which `nn.LSTM` uses for
-    inference on CPU, differs by float32 rounding). Used where no gradient is taken.
+    The decoder's input is one vector repeated over the future, so its projection W_ih x + b_ih +
+    b_hh is taken once instead of once per step (half the LSTM's arithmetic at decoder_hidden = in =
+    128), and the first step, from a zero state, needs no recurrent product. With tanh(x) =
+    2 sigmoid(2x) - 1, one sigmoid over all four gates (the cell gate's weight rows doubled once)
+    stands for torch's three sigmoids and a tanh, and a sigmoid for the cell's tanh: torch's CPU tanh
+    costs about three sigmoids. Used where no gradient is taken.
     """
-    if lstm.num_layers != 1 or lstm.bidirectional or lstm.proj_size or not lstm.batch_first:
-        raise ValueError("constant_input_lstm takes a one-layer, unidirectional, batch-first LSTM")
-    projected = F.linear(step_input, lstm.weight_ih_l0, lstm.bias_ih_l0)               # (S, 4 hidden)
-    h = step_input.new_zeros(len(step_input), lstm.hidden_size)
-    c = torch.zeros_like(h)
-    hidden = []
-    for _ in range(steps):
-        gates = F.linear(h, lstm.weight_hh_l0, lstm.bias_hh_l0).add_(projected)
+    if (lstm.num_layers != 1 or lstm.bidirectional or lstm.proj_size or not lstm.batch_first
+            or not lstm.bias):
+        raise ValueError("constant_input_lstm takes a one-layer, unidirectional, batch-first LSTM with biases")
+    size = lstm.hidden_size
+    doubled = torch.ones(4 * size, dtype=step_input.dtype, device=step_input.device)
+    doubled[2 * size:3 * size] = 2.0                     # torch's gate order: input, forget, cell, output
+    projected = torch.addmm(lstm.bias_ih_l0 + lstm.bias_hh_l0, step_input, lstm.weight_ih_l0.t()).mul_(doubled)
+    recurrent = (lstm.weight_hh_l0 * doubled[:, None]).t()
+    gates = projected.sigmoid()
+    hidden, cell = [], None
+    for step in range(steps):
+        if step:
+            gates = torch.addmm(projected, hidden[-1], recurrent).sigmoid_()
         in_gate, forget_gate, cell_gate, out_gate = gates.unsafe_chunk(4, 1)
-        c = (forget_gate.sigmoid_() * c).add_(in_gate.sigmoid_() * cell_gate.tanh_())
-        h = out_gate.sigmoid_() * c.tanh()
-        hidden.append(h)
+        cell_input = in_gate * cell_gate.mul(2.0).sub_(1.0)                          # i tanh(g)
+        cell = cell_input if cell is None else (forget_gate * cell).add_(cell_input)
+        hidden.append(out_gate * cell.mul(2.0).sigmoid_().mul_(2.0).sub_(1.0))     # o tanh(c)
     return torch.stack(hidden, 1)
 
 

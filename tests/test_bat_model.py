@@ -273,8 +273,8 @@ def test_training_decodes_only_the_true_mode_and_the_loss_is_the_same_bits(cls, 
 
 
 def test_constant_input_lstm_is_the_lstm_fed_its_input_at_every_step():
-    """The decoder's no-gradient recurrence: the input projection taken once gives torch's LSTM over
-    the input repeated T times, under both of torch's CPU kernels (oneDNN and native)."""
+    """The decoder's no-gradient recurrence (projection taken once, tanh as a sigmoid) gives torch's
+    LSTM over the input repeated T times, under both of torch's CPU kernels (oneDNN and native)."""
     torch.manual_seed(0)
     lstm = torch.nn.LSTM(24, 16, batch_first=True)
     step_input = torch.randn(40, 24)
@@ -288,6 +288,8 @@ def test_constant_input_lstm_is_the_lstm_fed_its_input_at_every_step():
     torch.testing.assert_close(got, native, rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="one-layer"):
         constant_input_lstm(torch.nn.LSTM(24, 16, num_layers=2, batch_first=True), step_input, 3)
+    with pytest.raises(ValueError, match="with biases"):
+        constant_input_lstm(torch.nn.LSTM(24, 16, bias=False, batch_first=True), step_input, 3)
 
 
 @pytest.mark.parametrize("cls", [BAT, BATCartesian])
