@@ -9,6 +9,9 @@
   CS-LSTM); "bat inference vs cslstm-m" compares the prediction with CS-LSTM(M)'s, which decodes
   the same six maneuver modes (CS-LSTM decodes one). All are `benchmark.perf_tools.model_rates`: network compute on tensors built before
   the clock, and `predict` on numpy batches, each the fastest of three passes after a warm-up pass.
+- "bat decoder recurrence vs nn.LSTM": `bat.model.constant_input_lstm`, the no-gradient decoder
+  recurrence, against `nn.LSTM` over the repeated input, at the decoder's shape in prediction (a
+  batch of 128 samples x 6 modes); ms per call, the fastest of 20 after a warm-up call.
 - "bat scene-graph features build": the one-off build of the per-row scene measures
   (`bat.graph.scene_measures`) of a generated track table, reported apart from training.
 - BAT's prefetched training loop on real batches (`benchmark.perf_tools.pipeline_run`), for the
@@ -26,14 +29,15 @@ import time
 import warnings
 
 import numpy as np
+import torch
 
 from bat import graph
-from bat.model import ROW_FEATURES
+from bat.model import ROW_FEATURES, BATConfig, constant_input_lstm
 from bat.predictor import BAT, FIRST_IMPLEMENTATION
 from benchmark import registry
 from benchmark.contracts import ArraySampleSet, Batch
 from benchmark.perf import Figure, PerfSettings
-from benchmark.perf_tools import generated_split, make_model, model_rates, pipeline_figures, pipeline_run
+from benchmark.perf_tools import best_time, generated_split, make_model, model_rates, pipeline_figures, pipeline_run
 from benchmark.protocol import Protocol
 from benchmark.testing import synthetic_batch
 
@@ -98,6 +102,34 @@ def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
     return figures
 
 
+def decoder_figure(batch: int = 128, seed: int = 0, device: str = "cpu", repeats: int = 20,
+                   protocol: Protocol | None = None) -> Figure:
+    """ms per call of the decoder's no-gradient recurrence (`constant_input_lstm`) against `nn.LSTM`
+    fed the same input at every step: BAT's decoder size, `batch` samples x all maneuver modes."""
+    protocol = protocol or Protocol()
+    cfg = BATConfig(num_lat=protocol.num_lat, num_lon=protocol.num_lon, fut_len=protocol.fut_len)
+    torch.manual_seed(seed)
+    lstm = torch.nn.LSTM(cfg.decoder_hidden, cfg.decoder_hidden, batch_first=True).to(device)
+    step_input = torch.randn(batch * cfg.num_modes, cfg.decoder_hidden, device=device)
+    repeated = step_input.unsqueeze(1).expand(-1, cfg.fut_len, -1)
+
+    def timed(run):
+        def once():
+            run()
+            if step_input.is_cuda:
+                torch.cuda.synchronize(step_input.device)
+        once()
+        return best_time(once, repeats) * 1e3
+
+    with torch.no_grad():
+        ours = timed(lambda: constant_input_lstm(lstm, step_input, cfg.fut_len))
+        torch_lstm = timed(lambda: lstm(repeated))
+    rows = f"{batch} samples x {cfg.num_modes} modes, {cfg.fut_len} steps, hidden {cfg.decoder_hidden}"
+    return Figure(f"bat decoder recurrence vs nn.LSTM ({rows})", ours, "ms", baseline=torch_lstm,
+                  ratio=ours / torch_lstm, note="; ".join(filter(None, ["baseline: nn.LSTM over the repeated "
+                                                                          "input, no gradient", load_note()])))
+
+
 def feature_build_figures(rows: int = 300_000, seed: int = 0) -> list[Figure]:
     """Seconds and rows/s of the one-off scene-graph build for a generated track table (r = 25 ft)."""
     from benchmark.perf import synthetic_tracks
@@ -117,6 +149,7 @@ def feature_build_figures(rows: int = 300_000, seed: int = 0) -> list[Figure]:
 def bat_perf(settings: PerfSettings, n_batches: int = 20) -> list[Figure]:
     """The `bat` group."""
     figures = bat_perf_figures(seed=settings.seed, device=settings.device)
+    figures.append(decoder_figure(seed=settings.seed, device=settings.device))
     figures += feature_build_figures(seed=settings.seed)
     data, label = generated_split(seed=settings.seed)
     figures += pipeline_figures(BAT, pipeline_run(BAT, data, n_batches, settings.seed, settings.device), label)

@@ -1,7 +1,7 @@
 """BAT's `bench perf` figures: the paper's BAT and the first implementation beside CS-LSTM, and the
 one-off scene-graph build, on tiny inputs (a smoke test: the figures exist and are well formed)."""
 
-from bat.perf_model import FIRST, bat_perf_figures, feature_build_figures
+from bat.perf_model import FIRST, bat_perf_figures, decoder_figure, feature_build_figures
 from benchmark.perf import groups
 
 
@@ -22,3 +22,9 @@ def test_feature_build_is_reported_apart():
     seconds, rate = feature_build_figures(rows=20_000)
     assert seconds.unit == "s" and seconds.value > 0 and "once per dataset" in seconds.name
     assert rate.unit == "raw rows/s" and rate.value > 0
+
+
+def test_decoder_figure_times_the_recurrence_against_the_lstm():
+    fig = decoder_figure(batch=2, repeats=2)
+    assert fig.name.startswith("bat decoder recurrence vs nn.LSTM (2 samples x 6 modes, 25 steps")
+    assert fig.unit == "ms" and fig.value > 0 and fig.baseline > 0 and fig.ratio == fig.value / fig.baseline
