@@ -100,8 +100,8 @@ from benchmark.training import NetOutput, TensorBatch
 # 3: training decodes only the true maneuver's mode (same loss, other gradient rounding).
 # Changes of float32 rounding alone in predictions do not bump it: the no-gradient decoder recurrence,
 # `constant_input_lstm`, moved the point forecasts of 580,253 test samples by at most 4.6e-5 m (converge
-# BAT seed 2, first form) and 3.1e-5 m (converge ablation C, current form), and the rescored tables
-# render identically.
+# BAT seed 2, first form) and 3.1e-5 m (converge ablations C and D, current form), and the rescored
+# tables render identically.
 NETWORK_VERSION = "3"
 NUM_BEHAVIOUR_FEATURES = 9      # degree, closeness, eigenvector, BLE x3, BIE x3 (bat.graph)
 NUM_MEASURES = len(graph.MEASURES)
