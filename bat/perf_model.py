@@ -7,8 +7,9 @@
   them and `FIRST_IMPLEMENTATION` options, which build the grid graph with numpy inside every
   forward pass. Both carry CS-LSTM's samples/s on the same batches as baseline (ratio = BAT /
   CS-LSTM); "bat inference vs cslstm-m" compares the prediction with CS-LSTM(M)'s, which decodes
-  the same six maneuver modes (CS-LSTM decodes one). All are `benchmark.perf_tools.model_rates`: network compute on tensors built before
-  the clock, and `predict` on numpy batches, each the fastest of three passes after a warm-up pass.
+  the same six maneuver modes (CS-LSTM decodes one). All are `benchmark.perf_tools.model_rates`:
+  network compute on tensors built before the clock, and `predict` on numpy batches, each the
+  fastest of three passes after a warm-up pass.
 - "bat decoder recurrence vs nn.LSTM": `bat.model.constant_input_lstm`, the no-gradient decoder
   recurrence, against `nn.LSTM` over the repeated input, at the decoder's shape in prediction (a
   batch of 128 samples x 6 modes); ms per call, the fastest of 20 after a warm-up call.
@@ -37,7 +38,15 @@ from bat.predictor import BAT, FIRST_IMPLEMENTATION
 from benchmark import registry
 from benchmark.contracts import ArraySampleSet, Batch
 from benchmark.perf import Figure, PerfSettings
-from benchmark.perf_tools import best_time, generated_split, make_model, model_rates, pipeline_figures, pipeline_run
+from benchmark.perf_tools import (
+    best_time,
+    generated_split,
+    make_model,
+    model_rates,
+    pipeline_figures,
+    pipeline_run,
+    synchronise,
+)
 from benchmark.protocol import Protocol
 from benchmark.testing import synthetic_batch
 
@@ -116,8 +125,7 @@ def decoder_figure(batch: int = 128, seed: int = 0, device: str = "cpu", repeats
     def timed(run):
         def once():
             run()
-            if step_input.is_cuda:
-                torch.cuda.synchronize(step_input.device)
+            synchronise(step_input.device)
         once()
         return best_time(once, repeats) * 1e3
 
