@@ -120,8 +120,12 @@ def test_line_colours_stay_distinct_beyond_ten_models(n):
 
 def test_plot_rmse_gives_each_of_twelve_models_its_own_colour(tmp_path, monkeypatch):
     drawn = []
-    monkeypatch.setattr(plots, "_save", lambda fig, out, caption: drawn.extend(
-        matplotlib.colors.to_rgba(line.get_color()) for line in fig.axes[0].get_lines()))
+
+    def record_and_close(fig, out, caption):
+        drawn.extend(matplotlib.colors.to_rgba(line.get_color()) for line in fig.axes[0].get_lines())
+        plt.close(fig)
+
+    monkeypatch.setattr(plots, "_save", record_and_close)
     plots.plot_rmse([make_result(f"m{i:02d}") for i in range(12)], tmp_path / "r")
     assert len(drawn) == 12 and len(set(drawn)) == 12
 
