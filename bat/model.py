@@ -217,6 +217,11 @@ class PositionEncoding(nn.Module):
         return self.act(self.embed(coords * self.scale))
 
 
+def with_ego_mask(nbr_mask: Tensor) -> Tensor:
+    """(B, 1+G) bool: the ego (always present) then the neighbour slots' mask (B, G)."""
+    return torch.cat([torch.ones_like(nbr_mask[:, :1]), nbr_mask], 1)
+
+
 def last_hidden(lstm: nn.LSTM, seq: Tensor) -> Tensor:
     """Final hidden state (S, hidden) of `lstm` over a batch-first sequence (S, H, in)."""
     _, (h_n, _) = lstm(seq)
@@ -239,10 +244,25 @@ class GraphFeatures(nn.Module):
         self.warned = False
 
     def forward(self, inputs: TensorBatch) -> Tensor:
-        measures = inputs.row_features.get(ROW_FEATURES) if self.rule == "scene" else None
+        measures = self._scene_measures(inputs)
         if measures is not None:
-            present = torch.cat([torch.ones_like(inputs.nbr_mask[:, :1]), inputs.nbr_mask], 1)
-            return window_features(measures, present, self.dt)
+            return window_features(measures, with_ego_mask(inputs.nbr_mask), self.dt)
+        return self._grid_features(inputs)
+
+    def of_vehicles(self, inputs: TensorBatch, vehicles: Tensor) -> Tensor:
+        """The features (V, H, 9) of the vehicles selected by the mask `vehicles` (B, 1+G) bool, in
+        row-major order of the mask: `forward(inputs)[vehicles]`, the same values. The scene rule
+        takes the window features of the selected vehicles alone (most grid slots are empty)."""
+        measures = self._scene_measures(inputs)
+        if measures is None:
+            return self._grid_features(inputs)[vehicles]
+        selected = measures[vehicles].unsqueeze(1)                                       # (V, 1, H, 3)
+        return window_features(selected, torch.ones_like(selected[:, :, 0, 0], dtype=torch.bool), self.dt)[:, 0]
+
+    def _scene_measures(self, inputs: TensorBatch) -> Tensor | None:
+        return inputs.row_features.get(ROW_FEATURES) if self.rule == "scene" else None
+
+    def _grid_features(self, inputs: TensorBatch) -> Tensor:
         if self.rule == "scene" and not self.warned:
             warnings.warn(f"BAT graph=scene: this batch carries no '{ROW_FEATURES}' row features (it was not "
                           "gathered by the runner); its graph is the ego and its grid neighbours", stacklevel=2)
@@ -285,10 +305,11 @@ class BehaviourModule(nn.Module):
 class InteractionModule(nn.Module):
     """One LSTM shared by every vehicle.
 
-    histories (B, N, H, 2), present (B, N) bool, behaviour (B, N, H, 9) or None -> encodings
-    (B, N, hidden), 0 where absent. With behaviour features (P3) each frame's LSTM input is the
-    position encoding concatenated with the vehicle's behaviour embedding. Only present vehicles
-    go through the LSTM (most grid cells are empty).
+    histories (B, N, H, 2), present (B, N) bool, behaviour (P, H, 9) or None: the features of the
+    P present vehicles in row-major order of `present` -> encodings (B, N, hidden), 0 where absent.
+    With behaviour features (P3) each frame's LSTM input is the position encoding concatenated with
+    the vehicle's behaviour embedding. Only present vehicles go through the LSTM (most grid cells
+    are empty).
     """
 
     def __init__(self, cfg: BATConfig):
@@ -302,7 +323,7 @@ class InteractionModule(nn.Module):
         B, N = present.shape
         steps = self.encode_position(histories[present])                                 # (P, H, E)
         if self.encode_behaviour is not None:
-            steps = torch.cat([steps, self.encode_behaviour(behaviour[present])], -1)
+            steps = torch.cat([steps, self.encode_behaviour(behaviour)], -1)
         encoded = last_hidden(self.lstm, steps)                                          # (P, hidden)
         out = encoded.new_zeros(B, N, encoded.shape[-1])
         out[present] = encoded
@@ -494,25 +515,31 @@ class BATNetwork(nn.Module):
             size += cfg.priority_hidden if cfg.use_priority else cfg.interaction_hidden
         return size
 
-    def behaviour_vector(self, inputs: TensorBatch, features: Tensor | None = None) -> Tensor:
+    def behaviour_vector(self, inputs: TensorBatch) -> Tensor:
         """(B, behaviour_hidden): the behaviour LSTM's final hidden state (reading 2)."""
         if self.behaviour is None:
             raise ValueError("this BAT has no behaviour-aware module (ablation B)")
-        features = self.graph_features(inputs) if features is None else features
-        return self.behaviour(features[:, 0])
+        egos = torch.zeros_like(with_ego_mask(inputs.nbr_mask))
+        egos[:, 0] = True
+        return self.behaviour(self.graph_features.of_vehicles(inputs, egos))
 
     def encode(self, inputs: TensorBatch) -> tuple[Tensor, Tensor | None]:
         """Fused context (B, fusion_size) and the attention weights (B, G) or None."""
-        parts, attention, features = [self.position(inputs.hist)], None, None
-        if self.behaviour is not None:
-            features = self.graph_features(inputs)                                  # (B, 1+G, H, 9)
-            parts.append(self.behaviour_vector(inputs, features))
+        parts, attention = [self.position(inputs.hist)], None
+        if not self.cfg.interaction_reads_behaviour:
+            if self.behaviour is not None:
+                parts.append(self.behaviour_vector(inputs))
+            behaviour = None
+        else:
+            # one feature pass serves both modules: the ego is the first present vehicle of each row
+            with_ego = with_ego_mask(inputs.nbr_mask)
+            behaviour = self.graph_features.of_vehicles(inputs, with_ego)                # (P, H, 9)
+            per_row = with_ego.sum(1)
+            parts.append(self.behaviour(behaviour[per_row.cumsum(0) - per_row]))
         if self.interaction is not None:
             present = inputs.nbr_mask
             vehicles = torch.cat([inputs.hist.unsqueeze(1), inputs.nbrs], 1)      # (B, 1+G, H, 2)
-            with_ego = torch.cat([torch.ones_like(present[:, :1]), present], 1)
-            behaviour = features if self.cfg.interaction_reads_behaviour else None
-            encodings = self.interaction(vehicles, with_ego, behaviour)
+            encodings = self.interaction(vehicles, with_ego_mask(present), behaviour)
             ego, neighbours = encodings[:, 0], encodings[:, 1:]
             if self.priority is not None:
                 pooled, attention = self.priority(ego, neighbours, present)

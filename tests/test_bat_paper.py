@@ -183,6 +183,21 @@ def test_window_features_equal_the_grid_rules_features():
     np.testing.assert_allclose(got.numpy(), expected, rtol=1e-4, atol=1e-3)
 
 
+@pytest.mark.parametrize("rule", ["scene", "grid"])
+def test_features_of_selected_vehicles_are_those_of_the_whole_batch(rule):
+    batch = synthetic_batch(8, DEO2018, 7)
+    batch.row_features = {ROW_FEATURES: grid_measures(batch)}
+    inputs = TensorBatch.from_batch(batch)
+    features = make_model(BAT, graph=rule).network.graph_features
+    present = torch.cat([torch.ones(8, 1, dtype=torch.bool), inputs.nbr_mask], 1)
+    egos = torch.zeros_like(present)
+    egos[:, 0] = True
+    whole = features(inputs)
+    assert 8 < int(present.sum()) < present.numel()
+    for mask in (present, egos):
+        assert torch.equal(features.of_vehicles(inputs, mask), whole[mask])
+
+
 def test_network_reads_the_cached_measures_and_never_builds_a_graph(monkeypatch):
     batch = synthetic_batch(4, DEO2018, 6)
     batch.row_features = {ROW_FEATURES: grid_measures(batch)}
