@@ -10,6 +10,10 @@
   the same six maneuver modes (CS-LSTM decodes one). All are `benchmark.perf_tools.model_rates`:
   network compute on tensors built before the clock, and `predict` on numpy batches, each the
   fastest of three passes after a warm-up pass.
+- "bat prediction arithmetic vs cslstm": the floating-point operations of one predicted sample
+  (`benchmark.perf_tools.prediction_flops`, counted, not timed) of BAT and of CS-LSTM, and
+  "... arithmetic rate": those counts times the inference samples/s, the FLOP/s each achieves.
+  BAT's inference ratio to CS-LSTM is the product of the inverse count ratio and the rate ratio.
 - "bat decoder recurrence vs nn.LSTM": `bat.model.constant_input_lstm`, the no-gradient decoder
   recurrence, against `nn.LSTM` over the repeated input, at the decoder's shape in prediction (a
   batch of 128 samples x 6 modes); ms per call, the fastest of 20 after a warm-up call.
@@ -45,6 +49,7 @@ from benchmark.perf_tools import (
     model_rates,
     pipeline_figures,
     pipeline_run,
+    prediction_flops,
     synchronise,
 )
 from benchmark.protocol import Protocol
@@ -81,13 +86,14 @@ def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
     for other in (COMPARED_WITH, SAME_MODES):
         if other in registry.names("model"):
             runs.append((other, registry.model(other), {}, plain))
-    rates = {}
+    rates, flops = {}, {}
     for label, cls, options, batch in runs:
         model = make_model(cls, protocol, device, seed, options)
         batches = list(ArraySampleSet(batch).batches(model.settings()["batch_size"]))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             rates[label] = model_rates(model, batches)
+            flops[label] = prediction_flops(model, batches[0])
     note = load_note()
     figures = []
     for label, _, _, _ in runs:
@@ -108,7 +114,26 @@ def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
                               "samples/s", baseline=base, ratio=value / base,
                               note="; ".join(filter(None, [f"baseline: {SAME_MODES} inference, same {n_samples} "
                                                            "synthetic samples", note]))))
+    if COMPARED_WITH in rates:
+        figures += arithmetic_figures(flops, rates, note)
     return figures
+
+
+def arithmetic_figures(flops: dict, rates: dict, note: str | None) -> list[Figure]:
+    """BAT's counted prediction arithmetic per sample against CS-LSTM's, and the FLOP/s each achieves
+    (counted operations x inference samples/s): at equal FLOP/s, BAT's inference ratio would be the
+    inverse of the first ratio."""
+    ours, base = flops["bat"], flops[COMPARED_WITH]
+    achieved = {label: flops[label] * rates[label][1] / 1e9 for label in ("bat", COMPARED_WITH)}
+    counted = "matrix products and convolutions as torch's FlopCounterMode counts them, LSTMs 2 T N 4H (I + H)"
+    return [
+        Figure(f"bat prediction arithmetic vs {COMPARED_WITH} (floating-point operations per predicted sample, "
+               "counted)", ours / 1e6, "MFLOP/sample", baseline=base / 1e6, ratio=ours / base,
+               note=f"{counted}; at equal FLOP/s bat would predict at {base / ours:.3f}x {COMPARED_WITH}'s samples/s"),
+        Figure(f"bat prediction arithmetic rate vs {COMPARED_WITH} (counted operations x inference samples/s)",
+               achieved["bat"], "GFLOP/s", baseline=achieved[COMPARED_WITH],
+               ratio=achieved["bat"] / achieved[COMPARED_WITH], note=note),
+    ]
 
 
 def decoder_figure(batch: int = 128, seed: int = 0, device: str = "cpu", repeats: int = 20,

@@ -92,6 +92,41 @@ def model_rates(model: TorchPredictor, batches: list, repeats: int = 3) -> tuple
     return n / train_seconds, n / best_time(predict_pass, repeats)
 
 
+def prediction_flops(model: TorchPredictor, batch) -> float:
+    """Floating-point operations per sample of `model`'s network forward in prediction (eval mode,
+    no gradient) on the numpy `batch`: 2 m n k per matrix product (torch's FlopCounterMode, which
+    counts matrix products and convolutions, not elementwise work), plus 2 T N 4H (I + H) per
+    recurrent `nn.LSTM` call that the counter did not see (torch's fused CPU LSTM is one opaque op).
+    A count of the arithmetic, independent of the machine: samples/s x this = FLOP/s achieved."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    network, counter, lstm_flops, counted_before = model.network, FlopCounterMode(display=False), [], {}
+
+    def before(module, args):
+        counted_before[module] = counter.get_total_flops()
+
+    def after(module, args, output):
+        if counter.get_total_flops() == counted_before[module]:
+            x = args[0]
+            steps, rows = (x.shape[1], x.shape[0]) if module.batch_first else (x.shape[0], x.shape[1])
+            lstm_flops.append(2 * steps * rows * 4 * module.hidden_size * (module.input_size + module.hidden_size))
+
+    lstms = [m for m in network.modules() if isinstance(m, torch.nn.LSTM)]
+    if any(m.num_layers != 1 or m.bidirectional or m.proj_size for m in lstms):
+        raise ValueError("prediction_flops counts one-layer, unidirectional LSTMs only")
+    hooks = [h for m in lstms for h in (m.register_forward_pre_hook(before), m.register_forward_hook(after))]
+    was_training = network.training
+    network.eval()
+    try:
+        with torch.no_grad(), counter:
+            network(TensorBatch.from_batch(batch, model.device))
+    finally:
+        for h in hooks:
+            h.remove()
+        network.train(was_training)
+    return (counter.get_total_flops() + sum(lstm_flops)) / len(batch)
+
+
 def synchronise(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)

@@ -1,6 +1,8 @@
 """BAT's `bench perf` figures: the paper's BAT and the first implementation beside CS-LSTM, and the
 one-off scene-graph build, on tiny inputs (a smoke test: the figures exist and are well formed)."""
 
+import pytest
+
 from bat.perf_model import FIRST, bat_perf_figures, decoder_figure, feature_build_figures
 from benchmark.perf import groups
 
@@ -15,6 +17,12 @@ def test_bat_perf_figures_compare_both_bats_with_cslstm_on_the_same_batches():
     same = figures["bat inference vs cslstm-m (both decode all six maneuver modes)"]
     assert same.value == figures["bat inference"].value and same.ratio == same.value / same.baseline
     assert "baseline: cslstm-m inference" in same.note
+    counts = figures["bat prediction arithmetic vs cslstm (floating-point operations per predicted sample, counted)"]
+    rate = figures["bat prediction arithmetic rate vs cslstm (counted operations x inference samples/s)"]
+    assert counts.unit == "MFLOP/sample" and counts.value > counts.baseline > 0
+    assert rate.unit == "GFLOP/s" and rate.value > 0 and rate.baseline > 0
+    # samples/s = (FLOP/s) / (FLOP/sample), so the three ratios are tied
+    assert figures["bat inference"].ratio == pytest.approx(rate.ratio / counts.ratio, rel=1e-12)
     assert "bat" in groups()
 
 

@@ -6,11 +6,13 @@ import numpy as np
 import pytest
 import torch
 
+from benchmark.contracts import FitContext
 from benchmark.perf import Figure
-from benchmark.perf_tools import generated_split, pipeline_figures, pipeline_run
+from benchmark.perf_tools import generated_split, pipeline_figures, pipeline_run, prediction_flops
 from benchmark.prefetch import Prefetcher, pin
+from benchmark.protocol import Protocol
 from benchmark.testing import synthetic_batch
-from benchmark.training import TensorBatch
+from benchmark.training import NetOutput, TensorBatch, TorchPredictor
 
 
 def test_prefetch_keeps_the_order_and_converts_in_the_thread():
@@ -80,3 +82,58 @@ def test_pipeline_run_reports_wait_share_and_rates():
     assert figures[-1].ratio == pytest.approx(run["gather"] / run["end_to_end"])
     assert run["inference"] > 0
     assert np.isfinite([f.value for f in figures]).all()
+
+
+class UnrolledLSTM(torch.nn.LSTM):
+    """nn.LSTM written out with one addmm per product, so that torch's FlopCounterMode sees it."""
+
+    def forward(self, x):
+        h = c = x.new_zeros(len(x), self.hidden_size)
+        for t in range(x.shape[1]):
+            gates = torch.addmm(self.bias_ih_l0, x[:, t], self.weight_ih_l0.t())
+            gates = torch.addmm(gates + self.bias_hh_l0, h, self.weight_hh_l0.t())
+            i, f, g, o = gates.chunk(4, 1)
+            c = f.sigmoid() * c + i.sigmoid() * g.tanh()
+            h = o.sigmoid() * c.tanh()
+        return h.unsqueeze(1), (h.unsqueeze(0), c.unsqueeze(0))
+
+
+class HistoryLSTMNet(torch.nn.Module):
+    """An LSTM (input 2, hidden 4) over the ego history, then a linear head to T x 5 outputs."""
+
+    def __init__(self, fut_len, lstm_cls):
+        super().__init__()
+        self.fut_len = fut_len
+        self.lstm = lstm_cls(2, 4, batch_first=True)
+        self.head = torch.nn.Linear(4, fut_len * 5)
+
+    def forward(self, inputs):
+        _, (h, _) = self.lstm(inputs.hist)
+        raw = self.head(h[-1]).view(-1, 1, self.fut_len, 5)
+        return NetOutput(raw[..., :2], raw[..., 2:4].exp(), 0.5 * raw[..., 4].tanh(), torch.zeros(len(raw), 1))
+
+
+class HistoryLSTM(TorchPredictor):
+    name = "history-lstm"
+
+    def __init__(self, context, lstm_cls=torch.nn.LSTM):
+        super().__init__(context)
+        self.lstm_cls = lstm_cls
+
+    def build_network(self):
+        return HistoryLSTMNet(self.context.protocol.fut_len, self.lstm_cls)
+
+    def hyperparameters(self):
+        return {"lr": 1e-3, "batch_size": 8}
+
+
+@pytest.mark.parametrize("lstm_cls", [torch.nn.LSTM, UnrolledLSTM])
+def test_prediction_flops_count_every_matrix_product_once(lstm_cls):
+    protocol = Protocol()
+    model = HistoryLSTM(FitContext(protocol, progress=False), lstm_cls)
+    model.network = model.build_network()
+    model.network.train()
+    # by hand: the LSTM 2 x H steps x 4 gates x 4 hidden x (2 inputs + 4 hidden), the head 2 x 4 x 5T
+    expected = 2 * protocol.hist_len * 16 * 6 + 2 * 4 * 5 * protocol.fut_len
+    assert prediction_flops(model, synthetic_batch(6, protocol, 0)) == expected
+    assert model.network.training
