@@ -17,8 +17,12 @@ import time
 import numpy as np
 
 from baselines.immkf import STATE_DIM, IMMParams, IMMSystem, build_system, imm_filter
-from baselines.per_sample_loader import (REFERENCE_WORKERS, PerSampleDataset, per_sample_loading_rate,
-                                         per_sample_training_rate)
+from baselines.per_sample_loader import (
+    REFERENCE_WORKERS,
+    PerSampleDataset,
+    per_sample_loading_rate,
+    per_sample_training_rate,
+)
 from benchmark.perf import Figure, PerfSettings
 
 # The reference CS-LSTM code (Deo & Trivedi 2018) with its own per-sample `Dataset` loader and

@@ -7,8 +7,12 @@ import pytest
 import torch
 
 from baselines.cslstm import CSLSTM
-from baselines.per_sample_loader import (PerSampleDataset, per_sample_loading_rate, per_sample_training_rate,
-                                         per_track_tables)
+from baselines.per_sample_loader import (
+    PerSampleDataset,
+    per_sample_loading_rate,
+    per_sample_training_rate,
+    per_track_tables,
+)
 from benchmark.errors import BenchError
 from benchmark.perf_tools import generated_split, make_model
 from benchmark.training import TensorBatch

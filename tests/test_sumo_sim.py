@@ -471,4 +471,5 @@ def test_another_sumo_release_is_warned_about_once(capsys, monkeypatch):
     sumo_sim.warn_if_not_pinned("1.29.0")
     sumo_sim.warn_if_not_pinned("1.29.0")
     (line,) = capsys.readouterr().err.splitlines()
-    assert line.startswith(f"bench: warning: SUMO 1.29.0 is not {sumo_sim.PINNED_SUMO}, ") and "eclipse-sumo==1.28.0" in line
+    assert line.startswith(f"bench: warning: SUMO 1.29.0 is not {sumo_sim.PINNED_SUMO}, ")
+    assert "eclipse-sumo==1.28.0" in line

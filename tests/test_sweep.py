@@ -235,7 +235,8 @@ def test_a_stored_result_that_no_longer_counts_is_said_to_be_replaced(serial, tm
 
     out = tmp_path / "runs"
     shutil.copytree(serial / "runs", out)
-    other_data, other_code = out / "ngsim__cv__deo2018__quick__seed0.json", out / "ngsim__cv__deo2018__quick__seed1.json"
+    other_data = out / "ngsim__cv__deo2018__quick__seed0.json"
+    other_code = out / "ngsim__cv__deo2018__quick__seed1.json"
     fingerprint = json.loads(other_data.read_text())["data_fingerprint"]
     for path, changes in ((other_data, {"data_fingerprint": "75d893d904a614f6deea"}), (other_code, {})):
         result = json.loads(path.read_text())
