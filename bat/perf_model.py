@@ -7,9 +7,9 @@
   them and `FIRST_IMPLEMENTATION` options, which build the grid graph with numpy inside every
   forward pass. Both carry CS-LSTM's samples/s on the same batches as baseline (ratio = BAT /
   CS-LSTM); "bat inference vs cslstm-m" compares the prediction with CS-LSTM(M)'s, which decodes
-  the same six maneuver modes (CS-LSTM decodes one). All are `benchmark.perf_tools.model_rates`:
+  the same six maneuver modes (CS-LSTM decodes one). All are `benchmark.perf_tools.interleaved_rates`:
   network compute on tensors built before the clock, and `predict` on numpy batches, each the
-  fastest of three passes after a warm-up pass.
+  fastest of three passes after a warm-up pass, the models' passes taken in turns.
 - "bat prediction arithmetic vs cslstm": the floating-point operations of one predicted sample
   (`benchmark.perf_tools.prediction_flops`, counted, not timed) of BAT and of CS-LSTM, and
   "... arithmetic rate": those counts times the inference samples/s, the FLOP/s each achieves.
@@ -45,8 +45,8 @@ from benchmark.perf import Figure, PerfSettings
 from benchmark.perf_tools import (
     best_time,
     generated_split,
+    interleaved_rates,
     make_model,
-    model_rates,
     pipeline_figures,
     pipeline_run,
     prediction_flops,
@@ -86,14 +86,15 @@ def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
     for other in (COMPARED_WITH, SAME_MODES):
         if other in registry.names("model"):
             runs.append((other, registry.model(other), {}, plain))
-    rates, flops = {}, {}
-    for label, cls, options, batch in runs:
+    built = []
+    for _, cls, options, batch in runs:
         model = make_model(cls, protocol, device, seed, options)
-        batches = list(ArraySampleSet(batch).batches(model.settings()["batch_size"]))
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            rates[label] = model_rates(model, batches)
-            flops[label] = prediction_flops(model, batches[0])
+        built.append((model, list(ArraySampleSet(batch).batches(model.settings()["batch_size"]))))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        measured = interleaved_rates(built)
+        flops = {run[0]: prediction_flops(model, batches[0]) for run, (model, batches) in zip(runs, built, strict=True)}
+    rates = {run[0]: rate for run, rate in zip(runs, measured, strict=True)}
     note = load_note()
     figures = []
     for label, _, _, _ in runs:

@@ -2,7 +2,8 @@
 
 `neural_perf_figures`: training and inference throughput on the same synthetic batches
 (benchmark.testing.synthetic_batch, 30 % of grid cells occupied), with the model's quick-profile
-batch size and published layer sizes unless `options` say otherwise. Batches are converted to
+batch size and published layer sizes unless `options` say otherwise, the models' timed passes
+taken in turns (`interleaved_rates`). Batches are converted to
 tensors before the training clock starts, so the training figure is network compute (forward,
 loss, backward, clipping, Adam step); the inference figure times `predict` on numpy batches,
 conversions included.
@@ -14,6 +15,7 @@ samples/s, the share of the step spent waiting for data and the gather rate alon
 
 from __future__ import annotations
 
+import math
 import time
 from itertools import islice
 
@@ -50,18 +52,13 @@ def neural_perf_figures(model_classes, n_samples: int = 1024, seed: int = 0, pro
         raise BenchError(f"n_samples must be >= 1, got {n_samples}")
     protocol = protocol or Protocol()
     data = synthetic_split(n_samples, protocol, seed)
+    models = [make_model(cls, protocol, device, seed, options) for cls in model_classes]
+    rates = interleaved_rates([(m, list(data.batches(m.settings()["batch_size"]))) for m in models])
     figures = []
-    for cls in model_classes:
-        model = make_model(cls, protocol, device, seed, options)
-        train_rate, infer_rate = _throughput(model, data)
+    for cls, (train_rate, infer_rate) in zip(model_classes, rates, strict=True):
         figures.append(Figure(f"{cls.name} training", train_rate, "samples/s"))
         figures.append(Figure(f"{cls.name} inference", infer_rate, "samples/s"))
     return figures
-
-
-def _throughput(model: TorchPredictor, data) -> tuple[float, float]:
-    """(training, inference) samples per second of one model over every batch of `data`."""
-    return model_rates(model, list(data.batches(model.settings()["batch_size"])))
 
 
 def model_rates(model: TorchPredictor, batches: list, repeats: int = 3) -> tuple[float, float]:
@@ -71,13 +68,33 @@ def model_rates(model: TorchPredictor, batches: list, repeats: int = 3) -> tuple
     built before the clock; inference times `predict`. Each is one untimed pass over every batch
     (allocator, thread pool and caches warm), then the fastest of `repeats` timed passes: a
     single short pass after one warm-up step moved by a quarter between idle runs."""
+    return interleaved_rates([(model, batches)], repeats)[0]
+
+
+def interleaved_rates(runs: list, repeats: int = 3) -> list[tuple[float, float]]:
+    """`model_rates` of several (model, batches) pairs, their timed passes taken in turns (every
+    model's training pass, then every model's inference pass, `repeats` rounds): a slow spell of a
+    shared machine then falls on all of them, so the ratios between models move less than the rates."""
+    passes = [_timed_passes(model, batches) for model, batches in runs]
+    best = [[math.inf, math.inf] for _ in runs]
+    for kind in (0, 1):
+        for run_passes in passes:
+            run_passes[kind]()                      # warm-up
+        for _ in range(repeats):
+            for i, run_passes in enumerate(passes):
+                best[i][kind] = min(best[i][kind], best_time(run_passes[kind], 1))
+    sizes = [sum(len(b) for b in batches) for _, batches in runs]
+    return [(n / train, n / predict) for n, (train, predict) in zip(sizes, best, strict=True)]
+
+
+def _timed_passes(model: TorchPredictor, batches: list) -> tuple:
+    """(training pass, inference pass) of `model` over `batches`, each a no-argument callable."""
     hp = model.settings()
     optimizer = torch.optim.Adam(model.network.parameters(), lr=hp["lr"])
     tensors = [TensorBatch.from_batch(b, model.device) for b in batches]
-    n = sum(len(b) for b in batches)
-    model.network.train()
 
     def train_pass():
+        model.network.train()
         for inputs in tensors:
             model.train_step(inputs, optimizer, "nll", hp["grad_clip"])
         synchronise(model.device)
@@ -86,10 +103,7 @@ def model_rates(model: TorchPredictor, batches: list, repeats: int = 3) -> tuple
         for batch in batches:
             model.predict(batch)
 
-    train_pass()
-    train_seconds = best_time(train_pass, repeats)
-    predict_pass()
-    return n / train_seconds, n / best_time(predict_pass, repeats)
+    return train_pass, predict_pass
 
 
 def prediction_flops(model: TorchPredictor, batch) -> float:

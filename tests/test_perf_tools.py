@@ -8,7 +8,13 @@ import torch
 
 from benchmark.contracts import FitContext
 from benchmark.perf import Figure
-from benchmark.perf_tools import generated_split, pipeline_figures, pipeline_run, prediction_flops
+from benchmark.perf_tools import (
+    generated_split,
+    interleaved_rates,
+    pipeline_figures,
+    pipeline_run,
+    prediction_flops,
+)
 from benchmark.prefetch import Prefetcher, pin
 from benchmark.protocol import Protocol
 from benchmark.testing import synthetic_batch
@@ -137,3 +143,22 @@ def test_prediction_flops_count_every_matrix_product_once(lstm_cls):
     expected = 2 * protocol.hist_len * 16 * 6 + 2 * 4 * 5 * protocol.fut_len
     assert prediction_flops(model, synthetic_batch(6, protocol, 0)) == expected
     assert model.network.training
+
+
+def test_interleaved_rates_take_the_models_passes_in_turns():
+    protocol, calls = Protocol(), []
+    runs = []
+    for name in ("a", "b"):
+        model = HistoryLSTM(FitContext(protocol, progress=False))
+        model.network = model.build_network()
+        train_step, predict = model.train_step, model.predict
+        model.train_step = lambda *args, _f=train_step, _n=name: (calls.append(("train", _n)), _f(*args))[1]
+        model.predict = lambda batch, _f=predict, _n=name: (calls.append(("predict", _n)), _f(batch))[1]
+        runs.append((model, [synthetic_batch(4, protocol, 0), synthetic_batch(3, protocol, 1)]))
+    rates = interleaved_rates(runs, repeats=2)
+    assert len(rates) == 2 and all(r > 0 for pair in rates for r in pair)
+    # per kind: one warm-up pass each, then two rounds; each pass covers both batches of its model
+    one_round = ["a", "a", "b", "b"]
+    for kind, part in (("train", calls[:12]), ("predict", calls[12:])):
+        assert part == [(kind, n) for n in one_round] * 3
+    assert len(calls) == 24
