@@ -3,7 +3,8 @@
 `neural_perf_figures`: training and inference throughput on the same synthetic batches
 (benchmark.testing.synthetic_batch, 30 % of grid cells occupied), with the model's quick-profile
 batch size and published layer sizes unless `options` say otherwise, the models' timed passes
-taken in turns (`interleaved_rates`). Batches are converted to
+taken in turns (`interleaved_rates`); and the counted arithmetic of one predicted sample
+(`prediction_flops`), which does not depend on the machine. Batches are converted to
 tensors before the training clock starts, so the training figure is network compute (forward,
 loss, backward, clipping, Adam step); the inference figure times `predict` on numpy batches,
 conversions included.
@@ -53,11 +54,18 @@ def neural_perf_figures(model_classes, n_samples: int = 1024, seed: int = 0, pro
     protocol = protocol or Protocol()
     data = synthetic_split(n_samples, protocol, seed)
     models = [make_model(cls, protocol, device, seed, options) for cls in model_classes]
-    rates = interleaved_rates([(m, list(data.batches(m.settings()["batch_size"]))) for m in models])
+    runs = [(m, list(data.batches(m.settings()["batch_size"]))) for m in models]
     figures = []
-    for cls, (train_rate, infer_rate) in zip(model_classes, rates, strict=True):
-        figures.append(Figure(f"{cls.name} training", train_rate, "samples/s"))
-        figures.append(Figure(f"{cls.name} inference", infer_rate, "samples/s"))
+    for cls, (model, batches), (train_rate, infer_rate) in zip(model_classes, runs, interleaved_rates(runs),
+                                                               strict=True):
+        flops = prediction_flops(model, batches[0])
+        figures += [
+            Figure(f"{cls.name} training", train_rate, "samples/s"),
+            Figure(f"{cls.name} inference", infer_rate, "samples/s"),
+            Figure(f"{cls.name} prediction arithmetic (floating-point operations per predicted sample, counted)",
+                   flops / 1e6, "MFLOP/sample",
+                   note=f"not timed; x the inference rate: {flops * infer_rate / 1e9:.1f} GFLOP/s on this machine"),
+        ]
     return figures
 
 

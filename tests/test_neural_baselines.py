@@ -169,6 +169,10 @@ def test_unknown_option_and_bad_scale_are_bench_errors():
 
 def test_neural_perf_figures_report_both_rates_per_model():
     figures = neural_perf_figures(MODELS, n_samples=64, options={"hidden_scale": 0.25})
+    arithmetic = "prediction arithmetic (floating-point operations per predicted sample, counted)"
     assert [f["name"] for f in figures] == [f"{c.name} {kind}" for c in MODELS
-                                            for kind in ("training", "inference")]
-    assert all(f["unit"] == "samples/s" and f["value"] > 0 for f in figures)
+                                            for kind in ("training", "inference", arithmetic)]
+    assert all(f["unit"] == ("MFLOP/sample" if arithmetic in f["name"] else "samples/s") and f["value"] > 0
+               for f in figures)
+    counted = {f["name"].split()[0]: f["value"] for f in figures if arithmetic in f["name"]}
+    assert counted["cslstm-m"] > counted["cslstm"]      # six decoded modes against one
