@@ -162,3 +162,12 @@ def test_interleaved_rates_take_the_models_passes_in_turns():
     for kind, part in (("train", calls[:12]), ("predict", calls[12:])):
         assert part == [(kind, n) for n in one_round] * 3
     assert len(calls) == 24
+
+
+def test_prediction_flops_refuse_lstms_they_cannot_count():
+    protocol = Protocol()
+    model = HistoryLSTM(FitContext(protocol, progress=False))
+    model.network = model.build_network()
+    model.network.lstm = torch.nn.LSTM(2, 4, num_layers=2, batch_first=True)
+    with pytest.raises(ValueError, match="one-layer, unidirectional"):
+        prediction_flops(model, synthetic_batch(2, protocol, 0))
