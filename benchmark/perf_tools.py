@@ -69,20 +69,16 @@ def neural_perf_figures(model_classes, n_samples: int = 1024, seed: int = 0, pro
     return figures
 
 
-def model_rates(model: TorchPredictor, batches: list, repeats: int = 3) -> tuple[float, float]:
-    """(training, inference) samples/s of a built `model` over `batches` (numpy Batches).
+def interleaved_rates(runs: list, repeats: int = 3) -> list[tuple[float, float]]:
+    """(training, inference) samples/s of each built (model, batches) pair, batches being numpy Batches.
 
     Training times network compute (forward, loss, backward, clipping, optimiser step) on tensors
     built before the clock; inference times `predict`. Each is one untimed pass over every batch
-    (allocator, thread pool and caches warm), then the fastest of `repeats` timed passes: a
-    single short pass after one warm-up step moved by a quarter between idle runs."""
-    return interleaved_rates([(model, batches)], repeats)[0]
-
-
-def interleaved_rates(runs: list, repeats: int = 3) -> list[tuple[float, float]]:
-    """`model_rates` of several (model, batches) pairs, their timed passes taken in turns (every
-    model's training pass, then every model's inference pass, `repeats` rounds): a slow spell of a
-    shared machine then falls on all of them, so the ratios between models move less than the rates."""
+    (allocator, thread pool and caches warm), then the fastest of `repeats` timed passes: a single
+    short pass after one warm-up step moved by a quarter between idle runs. The models take their
+    timed passes in turns (every model's training pass, then every model's inference pass, `repeats`
+    rounds): a slow spell of a shared machine then falls on all of them, so the ratios between
+    models move less than the rates."""
     passes = [_timed_passes(model, batches) for model, batches in runs]
     best = [[math.inf, math.inf] for _ in runs]
     for kind in (0, 1):
