@@ -148,7 +148,7 @@ def plot_rmse(results: list[dict], out: Path, split: str = "overall") -> list[Pa
     from benchmark.leaderboard import seed_bootstrap, seed_cells, seeds_text
 
     dataset, protocol_name, profile = _one_group(results, "RMSE plot")
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = plt.subplots(figsize=(10, 4.5))
     pooled = False
     lines = []
     for name, cell in sorted(seed_cells(results).items()):
@@ -165,10 +165,11 @@ def plot_rmse(results: list[dict], out: Path, split: str = "overall") -> list[Pa
         ax.fill_between(horizons, low, high, color=colour, alpha=0.2, lw=0)
     ax.set(xlabel="prediction horizon (s)", ylabel="RMSE (m)",
            title=f"RMSE against horizon ({split} test set)")
-    ax.set_ylim(0, ax.get_ylim()[1] * 1.35)        # headroom: the legend sits above the curves
+    ax.set_ylim(0, None)
     ax.grid(alpha=0.3)
     band = "95 % interval over test vehicles" + (" and seeds where several" if pooled else "")
-    ax.legend(title=f"model (band: {band})", fontsize=8, loc="upper left")
+    # Beside the axes, not on them: with a dozen models no corner of the plot is free.
+    ax.legend(title="model", fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     caption = (f"{_context(dataset, protocol_name)}, profile {profile}; split {split}; band: {band}; "
                f"{_rmse_rule(results[0])}")
     return _save(fig, out, caption)

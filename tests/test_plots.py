@@ -220,3 +220,22 @@ def test_plot_rmse_pools_seeds_with_the_two_level_band(tmp_path, monkeypatch):
     np.testing.assert_allclose(lines["cv"], CV["splits"]["overall"]["rmse_m"])
     bands = [c.get_paths()[0].vertices[:, 1] for c in axes[0].collections]
     assert np.isclose(bands[0].min(), min(low)) and np.isclose(bands[0].max(), max(high))
+
+
+def test_plot_rmse_legend_sits_beside_the_axes_not_on_the_lines(tmp_path, monkeypatch):
+    saved = {}
+
+    def measure_and_close(fig, out, caption):
+        fig.tight_layout(rect=(0, 0.08, 1, 1))
+        renderer = fig.canvas.get_renderer()
+        ax = fig.axes[0]
+        saved["axes"] = ax.get_window_extent(renderer)
+        saved["legend"] = ax.get_legend().get_window_extent(renderer)
+        saved["figure"] = fig.bbox
+        plt.close(fig)
+
+    monkeypatch.setattr(plots, "_save", measure_and_close)
+    plots.plot_rmse([make_result(f"model-with-a-long-name-{i:02d}") for i in range(16)], tmp_path / "r")
+    axes, legend, figure = saved["axes"], saved["legend"], saved["figure"]
+    assert legend.x0 >= axes.x1                       # right of the plotting area
+    assert legend.x1 <= figure.x1 and legend.y0 >= figure.y0   # and still on the figure
