@@ -120,6 +120,14 @@ def test_committed_ablation_sweep_file_leaves_the_full_bat_to_the_headline():
     assert settings["out"] == "leaderboards/runs"
 
 
+def test_committed_ablation_seed_sweep_file_adds_seeds_1_and_2_of_the_close_ablations():
+    cells, settings = read_sweep_file(ROOT / "leaderboards" / "sweeps" / "converge-ablations-seeds.toml")
+    got = sorted((c.model, c.seed, c.sets) for c in cells)
+    assert got == sorted((m, s, ()) for m in ("bat-cartesian", "bat-nobehavior", "bat-nopriority") for s in (1, 2))
+    assert {(c.dataset, c.protocol, c.profile) for c in cells} == {("sim-us101", "deo2018", "converge")}
+    assert settings["out"] == "leaderboards/runs"
+
+
 def test_local_two_workers_equal_serial_runs_and_rerun_skips(serial, tmp_path, capsys):
     out = tmp_path / "sweep"
     assert main(["sweep"] + grid_args(serial / "ngsim", out) + ["--workers", "2"]) == 0
