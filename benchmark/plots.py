@@ -49,11 +49,16 @@ def _figure_paths(out: Path) -> tuple[Path, Path]:
     return Path(f"{stem}.png"), Path(f"{stem}.pdf")
 
 
+def lay_out(fig) -> None:
+    """Tight layout above the caption band (the bottom 8 % of the figure)."""
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+
+
 def _save(fig, out: Path, caption: str) -> list[Path]:
     """Put the wrapped caption under the axes, write PNG (150 dpi) and PDF, close the figure."""
     chars_per_line = int(fig.get_figwidth() * 17)      # ~17 characters per inch at 7 pt
     fig.text(0.01, 0.01, textwrap.fill(caption, chars_per_line), fontsize=7, ha="left", va="bottom")
-    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    lay_out(fig)
     paths = _figure_paths(out)
     paths[0].parent.mkdir(parents=True, exist_ok=True)
     for path in paths:

@@ -226,7 +226,7 @@ def test_plot_rmse_legend_sits_beside_the_axes_not_on_the_lines(tmp_path, monkey
     saved = {}
 
     def measure_and_close(fig, out, caption):
-        fig.tight_layout(rect=(0, 0.08, 1, 1))
+        plots.lay_out(fig)                            # as _save places the axes
         renderer = fig.canvas.get_renderer()
         ax = fig.axes[0]
         saved["axes"] = ax.get_window_extent(renderer)
