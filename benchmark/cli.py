@@ -57,7 +57,6 @@ def run_jobs(cfg, jobs: int) -> list[dict]:
                                          ("--train-dataset", cfg.train_dataset is not None)) if on]
     if unsupported:
         raise BenchError(f"--jobs {jobs}: not with {', '.join(unsupported)} (give --jobs 1)")
-    print(f"running {len(cfg.models)} models in {jobs} worker processes; each model's output in {cfg.out}/logs/")
     return run_in_workers(cfg, jobs, progress=cfg.progress)
 
 

@@ -606,8 +606,9 @@ class Progress:
                 f"waiting] {fmt_seconds(elapsed)} elapsed, ~{fmt_seconds(remaining)} left; {what}")
 
 
-def run_sweep(sweep: Sweep, dry_run: bool = False, progress: bool = True) -> list[dict]:
-    """Plan, then run every cell that is not done; returns [{cell, status, error, seconds}]."""
+def run_sweep(sweep: Sweep, dry_run: bool = False, progress: bool = True, announce: str | None = None) -> list[dict]:
+    """Plan, then run every cell that is not done; returns [{cell, status, error, seconds}].
+    `announce` is printed once the plan has passed its checks (bad input fails before it)."""
     if sweep.cache_dir:
         sweep.cache_dir = str(Path(sweep.cache_dir).resolve())
         os.environ["BENCH_CACHE"] = sweep.cache_dir
@@ -627,6 +628,8 @@ def run_sweep(sweep: Sweep, dry_run: bool = False, progress: bool = True) -> lis
         print(describe(plans, sweep.workers))
         return []
     todo = [p for p in plans if not p.done]
+    if announce:
+        print(announce, flush=True)
     print(f"sweep: {len(plans)} cells, {len(plans) - len(todo)} already done, {len(todo)} to run "
           f"({sweep.executor} executor, {sweep.workers} worker{'s' if sweep.workers > 1 else ''}); "
           f"logs in {sweep.log_dir}/", flush=True)
@@ -661,7 +664,8 @@ def run_in_workers(cfg, jobs: int, progress: bool = True) -> list[dict]:
     if cfg.data_dir is not None:
         spec["data_dir"] = cfg.data_dir
     sweep = Sweep(cells=expand(spec), out=Path(cfg.out), n_boot=cfg.n_boot, workers=jobs)
-    run_sweep(sweep, progress=progress)
+    run_sweep(sweep, progress=progress, announce=f"running {len(cfg.models)} models in {jobs} worker processes; "
+                                                 f"each model's output in {cfg.out}/logs/")
     return [read_result(p.path) for p in plan(sweep)]
 
 

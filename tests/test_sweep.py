@@ -179,6 +179,10 @@ def test_bench_run_jobs_equals_serial_runs(serial, tmp_path, capsys):
     assert "--jobs 0: expected 1 or more" in capsys.readouterr().err
     assert main(["run", "--models", "cv,immkf", "--jobs", "2", "--force"] + common) == 2
     assert "not with --force" in capsys.readouterr().err
+    missing = common[:2] + ["--data-dir", str(tmp_path / "missing")] + common[4:]
+    assert main(["run", "--models", "cv,immkf", "--jobs", "2"] + missing) == 2
+    printed = capsys.readouterr()
+    assert "missing: no such directory" in printed.err and "running" not in printed.out   # fails before announcing
 
 
 def test_ray_local_cluster_equals_serial_runs(serial, tmp_path, capsys):
