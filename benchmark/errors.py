@@ -41,7 +41,8 @@ class UnknownName(BenchError):
     """A model, dataset or protocol name that is not registered."""
 
     def __init__(self, kind, name, valid):
-        super().__init__(f"unknown {kind} '{name}'; valid {kind}s: {', '.join(sorted(valid))}")
+        plural = kind[:-2] + "es" if kind.endswith("is") else kind + "s"     # analysis -> analyses
+        super().__init__(f"unknown {kind} '{name}'; valid {plural}: {', '.join(sorted(valid))}")
 
 
 class MissingDependency(BenchError):

@@ -45,6 +45,12 @@ class Protocol:
     # split by vehicle id within each recording: id <= round(f1*max) train, <= round(f2*max) val
     split_rule: str = "vehicle-id-fraction"
     split_fractions: tuple = (0.7, 0.8)
+    # cross-validation folds (vehicle-id-fraction only): with split_folds K > 1 the ids of each
+    # recording fall in 2K equal bins by id / max id; fold k (0 .. K-1) tests on bins 2(K-k)-1 and
+    # 2(K-k), validates on the bin below (wrapping) and trains on the rest, so over the K folds every
+    # vehicle is tested once (K = 5: 70 / 10 / 20 %, as split_fractions' default). 1 = the reference
+    split_folds: int = 1
+    split_fold: int = 0
     # training windows: every train_stride-th window of the train split (by frame: frame % stride
     # == 0); consecutive windows one frame apart are near-duplicates. 1 = every window (reference).
     # Validation keeps every window.
@@ -133,7 +139,10 @@ class Protocol:
         return 2 * self.neighbour_radius_m / (self.grid_cells - 1)
 
     def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+        """The fields (tuples as lists); a field added after results were stored (LATER_FIELDS) only
+        when it differs from its default, so that every earlier result keeps its key."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()
+                if k not in LATER_FIELDS or v != LATER_FIELDS[k]}
 
     @classmethod
     def from_dict(cls, values: dict) -> Protocol:
@@ -176,6 +185,12 @@ class Protocol:
         if self.split_rule == "vehicle-id-fraction" and not 0 <= fractions[0] <= fractions[1] <= 1:
             fail(f"split_fractions={_show(fractions)}: expected 0 <= train <= validation <= 1 (cumulative "
                  "fractions of the vehicle ids; the rest is test)")
+        if self.split_folds > 1 and self.split_rule != "vehicle-id-fraction":
+            fail(f"split_folds={self.split_folds}: folds rotate the vehicle-id-fraction rule, not "
+                 f"split_rule={self.split_rule}")
+        if not 0 <= self.split_fold < self.split_folds:
+            fail(f"split_fold={self.split_fold}: expected a fold in 0..{self.split_folds - 1} "
+                 f"(split_folds={self.split_folds})")
         if self.num_lat != 3:
             fail(f"num_lat={self.num_lat}: every lateral rule gives 3 classes (keep, left, right)")
         if self.accel_ratio and self.accel_ratio <= self.brake_ratio:
@@ -210,6 +225,7 @@ FIELD_OPTIONS: dict[str, Option] = {
     "rate_hz": _POSITIVE, "downsample": _COUNT, "hist_frames": _COUNT, "fut_frames": _COUNT,
     "min_past_rows": Option(int, low=0), "min_future_frames": Option(int, low=0),
     "split_rule": Option(str, choices=("vehicle-id-fraction", "from-file")),
+    "split_folds": _COUNT, "split_fold": Option(int, low=0),
     "train_stride": _COUNT, "test_stride": _COUNT,
     "neighbour_layout": Option(str, choices=("lane-grid", "nearest-k")),
     "grid_lanes": _COUNT, "grid_cells": _COUNT, "grid_cell_m": _POSITIVE, "grid_range_m": _POSITIVE,
@@ -228,6 +244,11 @@ FIELD_OPTIONS: dict[str, Option] = {
     "horizon": Option(str, choices=("point", "window")),
     "mode": Option(str, choices=("predicted", "oracle", "best-of-k")),
 }
+
+
+# Fields added after results had been stored, with their defaults: `Protocol.to_dict` leaves them
+# out at these values, so that the results (and checkpoints) keyed before keep their keys.
+LATER_FIELDS = {"split_folds": 1, "split_fold": 0}
 
 
 def _show(value) -> str:

@@ -145,7 +145,8 @@ def collapse_lanes(lane: np.ndarray, locations: np.ndarray, protocol: Protocol) 
 
 
 def split_by_vehicle_id(recording, vehicle, protocol: Protocol, spans=None) -> np.ndarray:
-    """0 train / 1 val / 2 test: id <= round(f1 * max id) of its recording, <= round(f2 * max).
+    """0 train / 1 val / 2 test: id <= round(f1 * max id) of its recording, <= round(f2 * max);
+    with protocol.split_folds > 1, fold protocol.split_fold of `fold_split`.
 
     spans: `recording_spans(recording)` if known (rows grouped by recording: no per-recording masks)."""
     split = np.zeros(len(recording), np.int8)
@@ -155,9 +156,25 @@ def split_by_vehicle_id(recording, vehicle, protocol: Protocol, spans=None) -> n
     for rows in parts:
         ids = vehicle[rows]
         top = ids.max()
+        if protocol.split_folds > 1:
+            split[rows] = fold_split(ids, top, protocol.split_folds, protocol.split_fold)
+            continue
         ul1, ul2 = matlab_round(f1 * top), matlab_round(f2 * top)
         split[rows] = np.where(ids <= ul1, 0, np.where(ids <= ul2, 1, 2))
     return split
+
+
+def fold_split(ids: np.ndarray, top: int, folds: int, fold: int) -> np.ndarray:
+    """0 train / 1 val / 2 test of vehicle ids (>= 0) whose largest is `top` in fold `fold` of
+    `folds`: bin b = ceil(2 folds id / top) in 1 .. 2 folds (id 0 in bin 1); test = bins
+    2(folds - fold) - 1 and 2(folds - fold), val = the bin below them (bin 2 folds below bin 1),
+    train = the rest. Integer arithmetic, so the folds' test parts tile the ids exactly."""
+    ids = np.asarray(ids, dtype=np.int64)
+    bins = np.maximum((2 * folds * ids + top - 1) // max(int(top), 1), 1)
+    first_test = 2 * (folds - fold) - 1
+    val_bin = first_test - 1 if first_test > 1 else 2 * folds
+    test = (bins == first_test) | (bins == first_test + 1)
+    return np.where(test, 2, np.where(bins == val_bin, 1, 0)).astype(np.int8)
 
 
 def check_frames_step_by_one(tr: TrackArrays) -> None:

@@ -137,7 +137,7 @@ def test_cli_dispatches_registered_analyses(capsys):
 
     assert main(["analyze", "nope"]) == 2
     err = capsys.readouterr().err
-    assert "unknown analysis 'nope'" in err and "behaviour" in err and err.count("\n") == 1
+    assert "unknown analysis 'nope'; valid analyses: " in err and "behaviour" in err and err.count("\n") == 1
     with pytest.raises(SystemExit) as done:
         main(["analyze", "behaviour", "--help"])
     assert done.value.code == 0
