@@ -46,9 +46,10 @@ class Protocol:
     split_rule: str = "vehicle-id-fraction"
     split_fractions: tuple = (0.7, 0.8)
     # cross-validation folds (vehicle-id-fraction only): with split_folds K > 1 the ids of each
-    # recording fall in 2K equal bins by id / max id; fold k (0 .. K-1) tests on bins 2(K-k)-1 and
-    # 2(K-k), validates on the bin below (wrapping) and trains on the rest, so over the K folds every
-    # vehicle is tested once (K = 5: 70 / 10 / 20 %, as split_fractions' default). 1 = the reference
+    # recording fall in 2K bins with edges round(j / 2K * max id); fold k (0 .. K-1) tests on bins
+    # 2(K-k)-1 and 2(K-k), validates on the bin below (wrapping) and trains on the rest, so over the
+    # K folds every vehicle is tested once (K = 5: 70 / 10 / 20 %, fold 0 = the reference split;
+    # split_fractions are not read). 1 = the reference rule
     split_folds: int = 1
     split_fold: int = 0
     # training windows: every train_stride-th window of the train split (by frame: frame % stride

@@ -166,11 +166,14 @@ def split_by_vehicle_id(recording, vehicle, protocol: Protocol, spans=None) -> n
 
 def fold_split(ids: np.ndarray, top: int, folds: int, fold: int) -> np.ndarray:
     """0 train / 1 val / 2 test of vehicle ids (>= 0) whose largest is `top` in fold `fold` of
-    `folds`: bin b = ceil(2 folds id / top) in 1 .. 2 folds (id 0 in bin 1); test = bins
-    2(folds - fold) - 1 and 2(folds - fold), val = the bin below them (bin 2 folds below bin 1),
-    train = the rest. Integer arithmetic, so the folds' test parts tile the ids exactly."""
+    `folds`: 2 folds bins with edges round(j / (2 folds) * top), j = 1 .. 2 folds - 1 (MATLAB
+    rounding, as the reference's round(0.7 * max id)), bin 1 from id 0; test = bins 2(folds - fold)
+    - 1 and 2(folds - fold), val = the bin below them (bin 2 folds below bin 1), train = the rest.
+    The bins partition the ids, so the folds' test parts tile them; with 5 folds, fold 0 is the
+    reference's 70/10/20 split."""
     ids = np.asarray(ids, dtype=np.int64)
-    bins = np.maximum((2 * folds * ids + top - 1) // max(int(top), 1), 1)
+    edges = np.array([matlab_round(j / (2 * folds) * top) for j in range(1, 2 * folds)])
+    bins = np.searchsorted(edges, ids, side="left") + 1           # 1 + the number of edges below id
     first_test = 2 * (folds - fold) - 1
     val_bin = first_test - 1 if first_test > 1 else 2 * folds
     test = (bins == first_test) | (bins == first_test + 1)

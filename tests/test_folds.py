@@ -21,14 +21,20 @@ def test_the_folds_test_parts_tile_the_vehicle_ids(top):
     assert ((splits == 1).sum(0) <= 1).all()                         # and validated at most once
 
 
-def test_fold_0_of_5_is_the_reference_split_where_the_fractions_fall_on_whole_ids():
-    ids = np.arange(1, 101)
-    reference = split_by_vehicle_id(np.zeros(100, int), ids, Protocol())
-    folded = split_by_vehicle_id(np.zeros(100, int), ids, Protocol(split_folds=5))
+@pytest.mark.parametrize("top", [7, 15, 100, 103, 2000])
+def test_fold_0_of_5_is_the_reference_split(top):
+    ids = np.arange(1, top + 1)
+    reference = split_by_vehicle_id(np.zeros(top, int), ids, Protocol())
+    folded = split_by_vehicle_id(np.zeros(top, int), ids, Protocol(split_folds=5))
     assert np.array_equal(folded, reference)
-    assert [(reference == s).sum() for s in (0, 1, 2)] == [70, 10, 20]
+
+
+def test_the_folds_of_100_ids_are_the_tenths_they_name():
+    ids = np.arange(1, 101)
     fold_2 = split_by_vehicle_id(np.zeros(100, int), ids, Protocol(split_folds=5, split_fold=2))
     assert ids[fold_2 == 2].tolist() == list(range(41, 61)) and ids[fold_2 == 1].tolist() == list(range(31, 41))
+    fold_4 = split_by_vehicle_id(np.zeros(100, int), ids, Protocol(split_folds=5, split_fold=4))
+    assert ids[fold_4 == 2].tolist() == list(range(1, 21)) and ids[fold_4 == 1].tolist() == list(range(91, 101))
 
 
 def test_the_fold_fields_leave_the_reference_protocol_and_its_keys_unchanged():
