@@ -31,3 +31,15 @@ def test_committed_results_cover_every_registered_model():
     assert {r["model"] for r in results} == set(registry.names("model"))     # every model somewhere
     sim = {r["model"] for r in results if r["dataset"] == "sim-us101" and r["profile"] == "quick"}
     assert sim >= set(registry.default_models())                             # the default run's table
+
+
+FOLDS = ROOT / "folds"
+
+
+@pytest.mark.skipif(not (FOLDS / "runs").is_dir(), reason="no committed fold results")
+def test_committed_folds_table_rerenders_byte_for_byte():
+    """leaderboards/folds/folds.md is `bench analyze folds --runs leaderboards/folds/runs` (its defaults)."""
+    from benchmark.folds import pool_folds, render_pooled
+
+    text = render_pooled(pool_folds(load_results(FOLDS / "runs")), "cv", 1000)
+    assert (FOLDS / "folds.md").read_text() == text
