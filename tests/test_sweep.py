@@ -264,3 +264,11 @@ def test_a_stored_result_that_no_longer_counts_is_said_to_be_replaced(serial, tm
     printed = capsys.readouterr().out
     assert f"sweep: {other_data}: replaces a result made from other data" in printed
     assert json.loads(other_data.read_text())["data_fingerprint"] == fingerprint
+
+
+def test_committed_threshold_seed_sweep_adds_seeds_1_and_2_of_both_thresholds():
+    cells, settings = read_sweep_file(ROOT / "leaderboards" / "sweeps" / "converge-threshold-seeds.toml")
+    got = sorted((c.model, c.sets, c.seed) for c in cells)
+    assert got == sorted(("bat", (("bat.radius_ft", r),), s) for r in ("0", "50") for s in (1, 2))
+    assert {(c.dataset, c.protocol, c.profile) for c in cells} == {("sim-us101", "deo2018", "converge")}
+    assert settings["out"] == "leaderboards/runs"
