@@ -49,7 +49,7 @@ class Protocol:
     # recording fall in 2K bins with edges round(j / 2K * max id); fold k (0 .. K-1) tests on bins
     # 2(K-k)-1 and 2(K-k), validates on the bin below (wrapping) and trains on the rest, so over the
     # K folds every vehicle is tested once (K = 5: 70 / 10 / 20 %, fold 0 = the reference split;
-    # split_fractions are not read). 1 = the reference rule
+    # split_fractions must keep their default). 1 = the reference rule
     split_folds: int = 1
     split_fold: int = 0
     # training windows: every train_stride-th window of the train split (by frame: frame % stride
@@ -189,6 +189,10 @@ class Protocol:
         if self.split_folds > 1 and self.split_rule != "vehicle-id-fraction":
             fail(f"split_folds={self.split_folds}: folds rotate the vehicle-id-fraction rule, not "
                  f"split_rule={self.split_rule}")
+        if self.split_folds > 1 and fractions != Protocol.split_fractions:
+            fail(f"split_fractions={_show(fractions)} with split_folds={self.split_folds}: the folds cut "
+                 f"their own 2 x {self.split_folds} bins and do not read split_fractions; leave them at "
+                 f"{_show(Protocol.split_fractions)}")
         if not 0 <= self.split_fold < self.split_folds:
             fail(f"split_fold={self.split_fold}: expected a fold in 0..{self.split_folds - 1} "
                  f"(split_folds={self.split_folds})")

@@ -48,6 +48,8 @@ def test_the_fold_fields_leave_the_reference_protocol_and_its_keys_unchanged():
                          ({"split_folds": "0"}, "expected an integer >= 1")):
         with pytest.raises(BenchError, match=message):
             with_overrides(Protocol(), bad)
+    with pytest.raises(BenchError, match="do not read split_fractions"):
+        with_overrides(Protocol(), {"split_folds": "5", "split_fractions": "0.6,0.8"})
     with pytest.raises(BenchError, match="folds rotate the vehicle-id-fraction rule"):
         Protocol(split_rule="from-file", split_folds=5).validate()
 
