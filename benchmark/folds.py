@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmark import metrics
 from benchmark.analyses import Analysis
 from benchmark.errors import BenchError
+from benchmark.scoring import horizon_sums_summary
 
 FOLD_FIELDS = ("split_folds", "split_fold")
 
@@ -49,13 +49,9 @@ def _joined_sums(parts: list[dict], what: str) -> dict:
 
 def _summary(sums: dict, protocol: dict, n_vehicles: int, n_samples: int) -> dict:
     """RMSE, NLL and counts per horizon from summed per-step sums (as `benchmark.scoring`)."""
-    steps, rule = protocol["horizon_steps"], protocol["horizon"]
     sq, nll, count = (np.asarray(sums[k], float) for k in ("sq_err", "nll", "count"))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        nll_step = np.where(count > 0, nll / np.maximum(count, 1), np.nan)
-    return {"rmse_m": metrics.at_horizons(metrics.rmse_from_sums(sq, count), steps, rule).tolist(),
-            "nll": metrics.at_horizons(nll_step, steps, rule).tolist(),
-            "n": [int(count[w].min()) for w in metrics.horizon_windows(steps, rule)],
+    n, rmse, nll_h = horizon_sums_summary(sq, nll, count, protocol["horizon_steps"], protocol["horizon"])
+    return {"rmse_m": rmse.tolist(), "nll": nll_h.tolist(), "n": n,
             "n_samples": n_samples, "n_vehicles": n_vehicles,
             "sums": {"sq_err": sq.tolist(), "nll": nll.tolist(), "count": count.astype(int).tolist()}}
 

@@ -108,21 +108,31 @@ def _clean(values):
     return [None if not np.isfinite(v) else round(float(v), 6) for v in values]
 
 
+def horizon_sums_summary(sq_sum, nll_sum, count, steps, rule: str):
+    """(n per horizon, RMSE (H,) m, NLL (H,) nats) from per-step sums of squared errors and NLL
+    and per-step counts (T,); NaN where a step has no sample."""
+    count = np.asarray(count)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nll_step = np.where(count > 0, np.asarray(nll_sum) / np.maximum(count, 1), np.nan)
+    n = [int(count[window].min()) for window in metrics.horizon_windows(steps, rule)]
+    rmse = metrics.at_horizons(metrics.rmse_from_sums(np.asarray(sq_sum), count), steps, rule)
+    return n, rmse, metrics.at_horizons(nll_step, steps, rule)
+
+
 def summarise_group(s: SampleScores, protocol: Protocol, n_boot: int, seed: int) -> dict:
     steps, rule = protocol.horizon_steps, protocol.horizon
     sq_sum, count = metrics.masked_sums(s.sq, s.mask)
     nll_sum, _ = metrics.masked_sums(s.nll, s.mask)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        nll_step = np.where(count > 0, nll_sum / np.maximum(count, 1), np.nan)
+    n_per_horizon, rmse, nll = horizon_sums_summary(sq_sum, nll_sum, count, steps, rule)
     low, high = metrics.bootstrap_rmse(s.sq, s.mask, steps, rule, n_boot, seed, groups=s.vehicle)
     n = len(s.sq)
     out = {
-        "n": [int(count[window].min()) for window in metrics.horizon_windows(steps, rule)],
+        "n": n_per_horizon,
         "n_samples": n,
-        "rmse_m": _clean(metrics.at_horizons(metrics.rmse_from_sums(sq_sum, count), steps, rule)),
+        "rmse_m": _clean(rmse),
         "rmse_ci95": [_clean(low), _clean(high)],        # cluster bootstrap over vehicles
         "n_vehicles": int(len(np.unique(s.vehicle))),
-        "nll": _clean(metrics.at_horizons(nll_step, steps, rule)),
+        "nll": _clean(nll),
         "min_ade_m": _clean([s.min_ade.mean() if n else np.nan])[0],
         "min_fde_m": _clean([s.min_fde.mean() if n else np.nan])[0],
         "sums": {"sq_err": _clean(sq_sum), "nll": _clean(nll_sum), "count": [int(c) for c in count]},
