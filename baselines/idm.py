@@ -9,9 +9,11 @@ s = yL - y is the front-to-front distance to the leader (the batches carry no ve
 the fitted s0 includes the leader's length); without a leader the interaction term is dropped
 (free road). The leader is the nearest vehicle ahead (dy > 0) in the ego's grid column (the middle
 column, same lane) at t, predicted at constant velocity (its last history interval, clipped at 0);
-`protocol.grid_range_m` bounds how far ahead one can be seen. Integration: SUBSTEPS ballistic
-steps per window step (v clipped at 0, s floored at MIN_GAP_M); the acceleration is floored at
--MAX_BRAKE_MS2.
+`protocol.grid_range_m` bounds how far ahead one can be seen. With option ``leader=idm`` the leader
+is instead rolled forward by the same IDM behind its own leader (the next vehicle ahead in that
+column, at constant velocity), one level deep; a leader without one follows the no-leader rule.
+Integration: SUBSTEPS ballistic steps per window step (v clipped at 0, s floored at MIN_GAP_M);
+the acceleration is floored at -MAX_BRAKE_MS2.
 
 Lateral (axis 0): `immkf-road`'s lane-keeping model as a deterministic forecast, a critically damped
 spring from the last history interval's lateral speed toward the nearest known lane centre
@@ -71,9 +73,10 @@ LAT_TAU_BOUNDS = (0.2, 30.0)
 
 # ----------------------------------------------------------------------------- batch inputs
 
-def leader_track(batch: Batch, protocol) -> tuple[np.ndarray, np.ndarray]:
+def leader_track(batch: Batch, protocol, rank: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(has (B,) bool, track (B, H, 2) m): the nearest neighbour ahead (dy > 0 at t) in the ego's
-    grid column and its history, relative to the ego at t (zeros where there is none)."""
+    grid column and its history, relative to the ego at t (zeros where there is none); rank 1 is
+    the next one ahead of that, and so on."""
     cells = protocol.grid_cells
     middle = protocol.grid_lanes // 2
     slots = np.arange(middle * cells, (middle + 1) * cells)
@@ -81,15 +84,16 @@ def leader_track(batch: Batch, protocol) -> tuple[np.ndarray, np.ndarray]:
     present = np.asarray(batch.nbr_mask[:, slots])
     dy = nbrs[:, :, -1, 1]
     masked = np.where(present & (dy > 0), dy, np.inf)
-    pick = np.argmin(masked, 1)
+    pick = np.argsort(masked, 1, kind="stable")[:, rank]
     rows = np.arange(len(batch))
     has = np.isfinite(masked[rows, pick])
     return has, np.where(has[:, None, None], nbrs[rows, pick], 0.0)
 
 
-def same_lane_leader(batch: Batch, protocol) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(has (B,) bool, gap (B,) m, speed (B,) m/s) of the nearest neighbour ahead in the ego's column."""
-    has, track = leader_track(batch, protocol)
+def same_lane_leader(batch: Batch, protocol, rank: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(has (B,) bool, gap (B,) m, speed (B,) m/s) of the nearest neighbour ahead in the ego's column
+    (rank 0; `leader_track`), gap measured from the ego."""
+    has, track = leader_track(batch, protocol, rank)
     gap = np.where(has, track[:, -1, 1], np.inf)
     speed = (track[:, -1, 1] - track[:, -2, 1]) / protocol.dt
     return has, gap, np.where(has, np.maximum(speed, 0.0), 0.0)
@@ -113,34 +117,53 @@ def idm_acceleration(v, gap, dv, has_leader, p: IDMParams):
 
 
 def idm_rollout(v0, has_leader, gap0, leader_speed, p: IDMParams, dt: float, steps: int,
-                no_leader: str = "idm") -> np.ndarray:
+                no_leader: str = "idm", second=None) -> np.ndarray:
     """(B, T) ego longitudinal positions at the window steps from y = 0, speed v0 (B,) at t.
 
-    no_leader: "idm" (free-road IDM) or "cv" (constant velocity) for samples without a leader."""
+    no_leader: "idm" (free-road IDM) or "cv" (constant velocity) for samples without a leader.
+    second: None (the leader keeps constant velocity) or (has (B,), gap (B,) m from the ego,
+    speed (B,) m/s) of the leader's own leader, which keeps constant velocity while the leader
+    follows it by the same IDM (and the no-leader rule where it has none)."""
     h = dt / SUBSTEPS
     v = np.asarray(v0, dtype=np.float64).copy()
     y = np.zeros_like(v)
     leader = np.where(has_leader, gap0, 0.0).astype(np.float64)
-    vl = np.asarray(leader_speed, dtype=np.float64)
+    vl = np.asarray(leader_speed, dtype=np.float64).copy()
+    if second is not None:
+        has2 = np.asarray(second[0], bool) & np.asarray(has_leader, bool)
+        ahead = np.where(has2, second[1], 0.0).astype(np.float64)
+        v2 = np.asarray(second[2], dtype=np.float64)
     out = np.empty((len(v), steps))
     for step in range(steps):
         for _ in range(SUBSTEPS):
-            acc = idm_acceleration(v, leader - y, v - vl, has_leader, p)
-            if no_leader == "cv":
-                acc = np.where(has_leader, acc, 0.0)
-            v_new = np.maximum(v + acc * h, 0.0)
-            y = y + 0.5 * (v + v_new) * h
-            v = v_new
-            leader = leader + vl * h
+            acc = _step_acceleration(v, leader - y, vl, has_leader, p, no_leader)
+            v, y = _advance(v, y, acc, h)
+            if second is None:
+                leader = leader + vl * h
+            else:
+                acc_l = _step_acceleration(vl, ahead - leader, v2, has2, p, no_leader)
+                vl, leader = _advance(vl, leader, np.where(has_leader, acc_l, 0.0), h)
+                ahead = ahead + v2 * h
         out[:, step] = y
     return out
 
 
+def _step_acceleration(v, gap, v_ahead, has_ahead, p: IDMParams, no_leader: str):
+    acc = idm_acceleration(v, gap, v - v_ahead, has_ahead, p)
+    return np.where(has_ahead, acc, 0.0) if no_leader == "cv" else acc
+
+
+def _advance(v, y, acc, h):
+    """(speed, position) after one ballistic substep of length h s (speed clipped at 0)."""
+    v_new = np.maximum(v + acc * h, 0.0)
+    return v_new, y + 0.5 * (v + v_new) * h
+
+
 def predict_mean(hist, has, gap, speed, lane_centres, p: IDMParams, dt: float, steps: int,
-                 no_leader: str = "idm") -> np.ndarray:
-    """(B, T, 2) mean future positions relative to the ego at t."""
+                 no_leader: str = "idm", second=None) -> np.ndarray:
+    """(B, T, 2) mean future positions relative to the ego at t (second: `idm_rollout`)."""
     vx, vy = ego_speeds(hist, dt)
-    lon = idm_rollout(vy, has, gap, speed, p, dt, steps, no_leader)
+    lon = idm_rollout(vy, has, gap, speed, p, dt, steps, no_leader, second)
     c0 = lane_targets(lane_centres, len(hist))[:, 0]
     lat = lane_keeping_forecast(c0, vx, p.lat_tau, dt, steps)
     return np.stack([lat, lon], -1)
@@ -157,12 +180,12 @@ def _from_vector(theta, base: IDMParams) -> IDMParams:
 
 
 def fit_idm(v_ego, has, gap, speed, fut_y, fut_mask, dt: float, start: IDMParams = IDMParams(),
-            max_evals: int = 400, no_leader: str = "idm") -> tuple[IDMParams, float]:
+            max_evals: int = 400, no_leader: str = "idm", second=None) -> tuple[IDMParams, float]:
     """IDM parameters minimising the mean squared longitudinal error; (params, mse m^2)."""
     steps = fut_y.shape[1]
 
     def loss(theta):
-        pred = idm_rollout(v_ego, has, gap, speed, _from_vector(theta, start), dt, steps, no_leader)
+        pred = idm_rollout(v_ego, has, gap, speed, _from_vector(theta, start), dt, steps, no_leader, second)
         value = float(((pred - fut_y) ** 2)[fut_mask].mean())
         return value if np.isfinite(value) else 1e9
 
@@ -191,12 +214,14 @@ PROFILE_DEFAULTS = {"quick": {"fit_samples": 5000, "max_evals": 400},
                     "paper": {"fit_samples": 20000, "max_evals": 800}}
 # no training loop to converge: under the converge profile it is fitted as under paper
 PROFILE_DEFAULTS["converge"] = PROFILE_DEFAULTS["paper"]
-OPTION_TYPES = {"fit_samples": int, "max_evals": int, "no_leader": str}
+OPTION_TYPES = {"fit_samples": int, "max_evals": int, "no_leader": str, "leader": str}
 NO_LEADER_RULES = ("idm", "cv")
+LEADER_MODELS = ("cv", "idm")
 
 
 class IDM(SingleTrackPredictor):
-    """IDM behind the same-lane leader (CV leader), lane keeping laterally, spread fitted per step."""
+    """IDM behind the same-lane leader (CV leader, or IDM one level deep), lane keeping laterally,
+    spread fitted per step."""
 
     name = "idm"
     description = ("Intelligent Driver Model behind the same-lane leader (constant-velocity leader, free road "
@@ -206,35 +231,43 @@ class IDM(SingleTrackPredictor):
     def __init__(self, context: FitContext):
         super().__init__(context)
         self.settings = parse_options(self.name, context.options, context.profile, OPTION_TYPES,
-                                      {k: dict(v, no_leader="") for k, v in PROFILE_DEFAULTS.items()})
-        if self.settings["no_leader"] not in ("",) + NO_LEADER_RULES:
-            raise BenchError(f"{self.name}: option no_leader={self.settings['no_leader']}: expected one of "
-                             f"{', '.join(NO_LEADER_RULES)}")
+                                      {k: dict(v, no_leader="", leader="cv") for k, v in PROFILE_DEFAULTS.items()})
+        for option, valid in (("no_leader", ("",) + NO_LEADER_RULES), ("leader", LEADER_MODELS)):
+            if self.settings[option] not in valid:
+                raise BenchError(f"{self.name}: option {option}={self.settings[option]}: expected one of "
+                                 f"{', '.join(v for v in valid if v)}")
         self.no_leader = "idm"
 
+    def leaders(self, batch: Batch):
+        """(has, gap, speed, second) of `idm_rollout`: the leader and, under leader=idm, its own."""
+        protocol = self.context.protocol
+        has, gap, speed = same_lane_leader(batch, protocol)
+        second = same_lane_leader(batch, protocol, rank=1) if self.settings["leader"] == "idm" else None
+        return has, gap, speed, second
+
     def inputs(self, batch: Batch):
-        has, gap, speed = same_lane_leader(batch, self.context.protocol)
-        return batch.hist, has, gap, speed, batch.lane_centres
+        has, gap, speed, second = self.leaders(batch)
+        return batch.hist, has, gap, speed, batch.lane_centres, second
 
     def fit(self, train: SampleSet, val: SampleSet) -> IDM:
         batch = subsample(train, self.settings["fit_samples"], self.context.seed, self.name)
         if not batch.fut_mask.any():
             raise BenchError(f"{self.name}: the training subsample has no observed future step to fit on")
-        hist, has, gap, speed, lanes = self.inputs(batch)
+        hist, has, gap, speed, lanes, second = self.inputs(batch)
         vx, vy = ego_speeds(hist, self.dt)
         fut = np.asarray(batch.fut, dtype=np.float64)
         # the no-leader rule ("idm": free road; "cv": constant velocity, the leader being possibly
         # just beyond the grid) is chosen on the validation split unless given as an option
         choices = [self.settings["no_leader"]] if self.settings["no_leader"] else list(NO_LEADER_RULES)
         check = subsample(val, self.settings["fit_samples"], self.context.seed, self.name) if len(val) else batch
-        v_has, v_gap, v_speed = same_lane_leader(check, self.context.protocol)
+        v_has, v_gap, v_speed, v_second = self.leaders(check)
         v_vy = ego_speeds(check.hist, self.dt)[1]
         v_fut = np.asarray(check.fut[..., 1], dtype=np.float64)
         fits = {}
         for rule in choices:
             params, lon_mse = fit_idm(vy, has, gap, speed, fut[..., 1], batch.fut_mask, self.dt,
-                                      max_evals=self.settings["max_evals"], no_leader=rule)
-            pred = idm_rollout(v_vy, v_has, v_gap, v_speed, params, self.dt, v_fut.shape[1], rule)
+                                      max_evals=self.settings["max_evals"], no_leader=rule, second=second)
+            pred = idm_rollout(v_vy, v_has, v_gap, v_speed, params, self.dt, v_fut.shape[1], rule, v_second)
             fits[rule] = (params, lon_mse, float(((pred - v_fut) ** 2)[check.fut_mask].mean()))
         self.no_leader = min(fits, key=lambda rule: fits[rule][2])
         params, lon_mse, _ = fits[self.no_leader]
@@ -247,21 +280,31 @@ class IDM(SingleTrackPredictor):
                            "check_split": "val" if len(val) else "train",
                            "check_lon_mse": {rule: fit[2] for rule, fit in fits.items()},
                            "params_by_rule": {rule: fit[0].to_dict() for rule, fit in fits.items()}}
+        if second is not None:
+            self.fit_report["second_leader_fraction"] = float((second[0] & has).mean())
         return self
 
     def mean(self, batch: Batch) -> np.ndarray:
-        return predict_mean(*self.inputs(batch), self.params, self.dt, self.context.protocol.fut_len,
-                            self.no_leader)
+        hist, has, gap, speed, lanes, second = self.inputs(batch)
+        return predict_mean(hist, has, gap, speed, lanes, self.params, self.dt, self.context.protocol.fut_len,
+                            self.no_leader, second)
 
     def report(self) -> dict:
         if self.params is None:
             return {}
-        return {"params": self.params.to_dict(), "delta": 4, "no_leader": self.no_leader, "fit": dict(self.fit_report),
-                "sigma_m": self.sigma.tolist(), "rho": self.rho.tolist()}
+        # the leader model enters the report only when it is not the default constant velocity, so
+        # the reports of results from before the option existed are what the code writes today
+        leader = {"leader": self.settings["leader"]} if self.settings["leader"] != "cv" else {}
+        return {"params": self.params.to_dict(), "delta": 4, "no_leader": self.no_leader, **leader,
+                "fit": dict(self.fit_report), "sigma_m": self.sigma.tolist(), "rho": self.rho.tolist()}
 
     def get_state(self) -> dict:
-        return self.state(no_leader=self.no_leader)
+        return self.state(no_leader=self.no_leader, leader=self.settings["leader"])
 
     def set_state(self, state: dict) -> None:
+        saved = state.get("leader", "cv")
+        if saved != self.settings["leader"]:
+            raise BenchError(f"{self.name}: state saved with leader={saved}, this predictor has "
+                             f"leader={self.settings['leader']}")
         self.restore(state, IDMParams)
         self.no_leader = state["no_leader"]

@@ -16,6 +16,7 @@ from baselines.idm import (
 )
 from baselines.immkf_road import lane_keeping_forecast
 from benchmark.contracts import ArraySampleSet, FitContext
+from benchmark.errors import BenchError
 from benchmark.protocol import Protocol
 from benchmark.testing import synthetic_batch
 
@@ -79,6 +80,58 @@ def test_leader_is_the_nearest_vehicle_ahead_in_the_ego_column():
     np.testing.assert_allclose(gap[[0, 2]], [20.0, 12.0], atol=1e-5)
     np.testing.assert_allclose(speed[[0, 2]], [10.0, 8.0], atol=1e-3)
     assert G == 39
+    has2, gap2, speed2 = same_lane_leader(batch, PROTOCOL, rank=1)      # the leader's own leader
+    assert has2.tolist() == [True, False, False, False]
+    assert gap2[0] == pytest.approx(25.0, abs=1e-5) and speed2[0] == pytest.approx(12.0, abs=1e-3)
+
+
+def platoon_ode(p: IDMParams, v_ahead: float):
+    """d/dt of (y ego, v ego, y leader, v leader) with the leader's leader at constant speed."""
+    def rhs(t, z, start_ahead):
+        y, v, yl, vl = z
+        ahead = start_ahead + v_ahead * t
+        acc = idm_acceleration(np.array([v]), np.array([yl - y]), np.array([v - vl]), np.array([True]), p)[0]
+        acc_l = idm_acceleration(np.array([vl]), np.array([ahead - yl]), np.array([vl - v_ahead]),
+                                 np.array([True]), p)[0]
+        return [v, acc, vl, acc_l]
+    return rhs
+
+
+def test_leader_one_level_deep_converges_to_scipy_integration_of_a_three_car_platoon(monkeypatch):
+    from scipy.integrate import solve_ivp
+
+    import baselines.idm
+
+    p = IDMParams(v0=30.0, T=1.2, s0=4.0, a=1.2, b=2.0)
+    v, gap, vl, gap2, v2 = 20.0, 30.0, 18.0, 55.0, 12.0
+    steps = PROTOCOL.fut_len
+    times = DT * np.arange(1, steps + 1)
+    ref = solve_ivp(platoon_ode(p, v2), (0, times[-1]), [0.0, v, gap, vl], t_eval=times, args=(gap2,),
+                    rtol=1e-10, atol=1e-10)
+    assert ref.y[3].min() > 1.0                                           # nobody stops: a smooth ODE
+
+    def rollout():
+        return idm_rollout(np.array([v]), np.array([True]), np.array([gap]), np.array([vl]), p, DT, steps,
+                           second=(np.array([True]), np.array([gap2]), np.array([v2])))[0]
+
+    y = rollout()
+    error = np.abs(y - ref.y[0]).max()
+    assert error < 0.15                                                   # 4 ballistic substeps, over 5 s
+    monkeypatch.setattr(baselines.idm, "SUBSTEPS", 40)
+    assert np.abs(rollout() - ref.y[0]).max() < error / 7                 # first order in the substep
+    cv_leader = idm_rollout(np.array([v]), np.array([True]), np.array([gap]), np.array([vl]), p, DT, steps)[0]
+    assert y[-1] < cv_leader[-1] - 1.0          # the leader brakes for the slower car ahead: so does the ego
+
+
+def test_leader_without_its_own_leader_keeps_the_no_leader_rule():
+    p = IDMParams(v0=30.0, T=1.2, s0=4.0, a=1.2, b=2.0)
+    v, has, gap, vl = np.array([20.0, 15.0]), np.array([True, False]), np.array([30.0, 0.0]), np.array([18.0, 0.0])
+    none_ahead = (np.zeros(2, bool), np.zeros(2), np.zeros(2))
+    cv_leader = idm_rollout(v, has, gap, vl, p, DT, 25, no_leader="cv")
+    np.testing.assert_array_equal(idm_rollout(v, has, gap, vl, p, DT, 25, "cv", second=none_ahead), cv_leader)
+    free_leader = idm_rollout(v, has, gap, vl, p, DT, 25, "idm", second=none_ahead)
+    assert free_leader[0, -1] > idm_rollout(v, has, gap, vl, p, DT, 25, "idm")[0, -1]   # leader speeds up
+    np.testing.assert_array_equal(free_leader[1], idm_rollout(v, has, gap, vl, p, DT, 25, "idm")[1])
 
 
 def simulated(params: IDMParams, n: int, seed: int):
@@ -117,3 +170,27 @@ def test_predictor_fits_on_batches_and_reports_json():
     report = json.loads(json.dumps(model.report()))
     assert set(report["params"]) == {"v0", "T", "s0", "a", "b", "lat_tau"}
     assert 0 < report["fit"]["leader_fraction"] < 1
+    assert "leader" not in report and "second_leader_fraction" not in report["fit"]
+
+
+def test_predictor_with_the_leader_one_level_deep():
+    batch = synthetic_batch(300, PROTOCOL, seed=2)
+    options = {"fit_samples": 200, "max_evals": 30, "leader": "idm"}
+    model = IDM(FitContext(PROTOCOL, options=options)).fit(ArraySampleSet(batch), ArraySampleSet(batch))
+    sample = ArraySampleSet(batch).gather(np.arange(20))
+    model.predict(sample).validate(n=20, steps=PROTOCOL.fut_len)
+    report = model.report()
+    assert report["leader"] == "idm"
+    assert 0 <= report["fit"]["second_leader_fraction"] <= report["fit"]["leader_fraction"]
+    state = model.get_state()
+    plain = IDM(FitContext(PROTOCOL, options={"fit_samples": 200, "max_evals": 30}))
+    with pytest.raises(BenchError, match="leader=idm"):
+        plain.set_state(state)
+    again = IDM(FitContext(PROTOCOL, options=options))
+    again.set_state(state)
+    np.testing.assert_array_equal(again.predict(sample).mu, model.predict(sample).mu)
+
+
+def test_unknown_leader_model_is_one_clear_error():
+    with pytest.raises(BenchError, match="option leader=ca: expected one of cv, idm"):
+        IDM(FitContext(PROTOCOL, options={"leader": "ca"}))
