@@ -352,5 +352,8 @@ def with_overrides(protocol: Protocol, overrides: dict[str, str]) -> Protocol:
             raise BenchError(f"--set {key}={text}: {exc}") from None
         given[name] = text
     if changes and "name" not in changes:
-        changes["name"] = protocol.name + "+" + ",".join(f"{k}={given[k]}" for k in changes)
+        # in the fields' declared order, not the command line's: the same protocol gets one name
+        # (and so one result key and one leaderboard group) however its --set pairs are ordered
+        named = [name for name in fields if name in changes]
+        changes["name"] = protocol.name + "+" + ",".join(f"{k}={given[k]}" for k in named)
     return dataclasses.replace(protocol, **changes).validate()

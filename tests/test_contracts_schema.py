@@ -71,6 +71,13 @@ def test_overrides_parse_types_and_rename():
         with_overrides(Protocol(), {"num_lon": "three"})
 
 
+def test_override_order_does_not_change_the_protocol_name():
+    one = with_overrides(Protocol(), {"context_vehicles": "all", "split_folds": "5", "split_fold": "2"})
+    other = with_overrides(Protocol(), {"split_fold": "2", "context_vehicles": "all", "split_folds": "5"})
+    assert one.name == other.name == "deo2018+split_folds=5,split_fold=2,context_vehicles=all"
+    assert one.to_dict() == other.to_dict()
+
+
 def test_cache_hit_rebuild_and_key(ngsim_dir):
     adapter = NgsimAdapter()
     tracks, index, meta = load_or_build(adapter, ngsim_dir, {}, Protocol(), progress=False)
