@@ -38,10 +38,11 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
-from baselines.immkf_road import lane_keeping_forecast, lane_targets, parse_options, subsample
+from baselines.immkf_road import FIT_OPTIONS, lane_keeping_forecast, lane_targets, profile_settings, subsample
 from baselines.spread import SingleTrackPredictor
 from benchmark.contracts import Batch, FitContext, SampleSet
 from benchmark.errors import BenchError
+from benchmark.options import Option
 
 SUBSTEPS = 4
 MIN_GAP_M = 0.1
@@ -214,7 +215,6 @@ PROFILE_DEFAULTS = {"quick": {"fit_samples": 5000, "max_evals": 400},
                     "paper": {"fit_samples": 20000, "max_evals": 800}}
 # no training loop to converge: under the converge profile it is fitted as under paper
 PROFILE_DEFAULTS["converge"] = PROFILE_DEFAULTS["paper"]
-OPTION_TYPES = {"fit_samples": int, "max_evals": int, "no_leader": str, "leader": str}
 NO_LEADER_RULES = ("idm", "cv")
 LEADER_MODELS = ("cv", "idm")
 
@@ -226,16 +226,17 @@ class IDM(SingleTrackPredictor):
     name = "idm"
     description = ("Intelligent Driver Model behind the same-lane leader (constant-velocity leader, free road "
                    "without one), lane keeping laterally; IDM parameters and spread fitted on the training split")
+    option_specs = {**FIT_OPTIONS,
+                    "no_leader": Option(str, choices=NO_LEADER_RULES, help="rule for samples without a leader "
+                                        "(default: the one of the two fits better on the validation split)"),
+                    "leader": Option(str, choices=LEADER_MODELS, help="how the leader moves: constant velocity "
+                                     "(default) or the same IDM behind its own leader")}
     tiny_options = {"fit_samples": 64, "max_evals": 30}
 
     def __init__(self, context: FitContext):
         super().__init__(context)
-        self.settings = parse_options(self.name, context.options, context.profile, OPTION_TYPES,
-                                      {k: dict(v, no_leader="", leader="cv") for k, v in PROFILE_DEFAULTS.items()})
-        for option, valid in (("no_leader", ("",) + NO_LEADER_RULES), ("leader", LEADER_MODELS)):
-            if self.settings[option] not in valid:
-                raise BenchError(f"{self.name}: option {option}={self.settings[option]}: expected one of "
-                                 f"{', '.join(v for v in valid if v)}")
+        self.settings = profile_settings(self, context, {k: dict(v, no_leader="", leader="cv")
+                                                         for k, v in PROFILE_DEFAULTS.items()})
         self.no_leader = "idm"
 
     def leaders(self, batch: Batch):

@@ -60,6 +60,7 @@ from baselines.immkf import (
 )
 from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet
 from benchmark.errors import BenchError
+from benchmark.options import Option
 
 MODES = ("keep", "keep-acc", "left", "right", "cv")
 DEFAULT_LANE_WIDTH_M = 3.7
@@ -305,22 +306,18 @@ PROFILE_DEFAULTS = {"quick": {"fit_samples": 600, "max_evals": 150},
                     "paper": {"fit_samples": 4000, "max_evals": 600}}
 # no training loop to converge: under the converge profile it is fitted as under paper
 PROFILE_DEFAULTS["converge"] = PROFILE_DEFAULTS["paper"]
-OPTION_TYPES = {"fit_samples": int, "max_evals": int, "fit_objective": str}
 FIT_OBJECTIVES = ("combined", "mixture")
+FIT_OPTIONS = {"fit_samples": Option(int, low=1, help="training samples the parameters are fitted on "
+                                                      "(default by profile)"),
+               "max_evals": Option(int, low=1, help="objective evaluations of the L-BFGS-B fit (default by profile)")}
 
 
-def parse_options(name: str, options: dict, profile: str, types: dict, defaults: dict) -> dict:
-    if profile not in defaults:
-        raise BenchError(f"{name}: unknown profile '{profile}'; valid: {', '.join(defaults)}")
-    settings = dict(defaults[profile])
-    for key, value in options.items():
-        if key not in types:
-            raise BenchError(f"{name}: unknown option '{key}'; valid: {', '.join(types)}")
-        try:
-            settings[key] = types[key](value)
-        except (TypeError, ValueError):
-            raise BenchError(f"{name}: option {key}={value}: expected {types[key].__name__}") from None
-    return settings
+def profile_settings(cls, context: FitContext, defaults: dict) -> dict:
+    """The profile's defaults updated by the model's options, typed and checked by its declared
+    `option_specs` (the check the runner makes before any data is loaded)."""
+    if context.profile not in defaults:
+        raise BenchError(f"{cls.name}: unknown profile '{context.profile}'; valid: {', '.join(defaults)}")
+    return dict(defaults[context.profile]) | cls.check_options(context.options)
 
 
 def subsample(samples: SampleSet, limit: int, seed: int, name: str) -> Batch:
@@ -339,15 +336,14 @@ class IMMKFRoad(FittedFilterState, Predictor):
     params_class = RoadParams
     description = ("IMM Kalman filter with lane-keeping, lane-change left/right (to the lane centres), "
                    "CV and decaying-acceleration modes; noise, time constants and switching fitted")
+    option_specs = {**FIT_OPTIONS, "fit_objective": Option(str, choices=FIT_OBJECTIVES,
+                                                           help="what the fit minimises (default combined)")}
     tiny_options = {"fit_samples": 64, "max_evals": 20}
 
     def __init__(self, context: FitContext):
         super().__init__(context)
-        self.settings = parse_options(self.name, context.options, context.profile, OPTION_TYPES,
-                                      {k: dict(v, fit_objective="combined") for k, v in PROFILE_DEFAULTS.items()})
-        if self.settings["fit_objective"] not in FIT_OBJECTIVES:
-            raise BenchError(f"{self.name}: option fit_objective={self.settings['fit_objective']}: expected one "
-                             f"of {', '.join(FIT_OBJECTIVES)}")
+        self.settings = profile_settings(self, context, {k: dict(v, fit_objective="combined")
+                                                         for k, v in PROFILE_DEFAULTS.items()})
         self.params: RoadParams | None = None
         self.fit_report: dict = {}
 

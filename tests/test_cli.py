@@ -58,6 +58,20 @@ def test_unknown_names_exit_2(args, message, capsys):
     assert message in err and err.count("\n") == 1
 
 
+@pytest.mark.parametrize("model, setting, message", [
+    ("idm", "idm.leader=ca", "model 'idm': option leader=ca: expected one of cv, idm"),
+    ("idm", "idm.fit_samples=0", "model 'idm': option fit_samples=0: expected an integer >= 1"),
+    ("immkf-road", "immkf-road.fit_objective=nll", "option fit_objective=nll: expected one of combined, mixture"),
+])
+def test_bad_physics_option_exits_2_before_the_data_is_read(model, setting, message, tmp_path, capsys):
+    missing = tmp_path / "no-such-data"             # reading it would fail with another message
+    args = ["run", "--models", model, "--dataset", "ngsim", "--data-dir", str(missing), "--set", setting,
+            "--out", str(tmp_path / "r"), "--no-progress"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+
+
 def test_protocol_override_changes_name_and_cache(ngsim_dir, tmp_path, capsys):
     assert main(["run", "--models", "cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--out",
                  str(tmp_path / "r"), "--no-progress", "--bootstrap", "5", "--set", "horizon=window"]) == 0

@@ -33,6 +33,14 @@ def test_builtin_models_are_registered():
     assert "cv" in MODELS
 
 
+@pytest.mark.parametrize("name", MODELS)
+def test_every_model_declares_its_options(name):
+    """Declared options are what lets the runner refuse a bad --set before any data is loaded."""
+    cls = registry.model(name)
+    assert cls.declared_options() is not None
+    cls.check_options(dict(cls.tiny_options))
+
+
 def test_unknown_model_lists_valid_names():
     with pytest.raises(UnknownName, match="valid models: .*cv"):
         registry.model("no-such-model")
