@@ -246,7 +246,7 @@ def test_older_neighbour_field_spellings_are_accepted():
 
     renamed = with_overrides(ROUND, {"neighbor_k": "5", "neighbour_radius_m": "20"})
     assert renamed.neighbour_k == 5 and renamed.neighbour_radius_m == 20.0
-    assert renamed.name == "round2024+neighbour_k=5,neighbour_radius_m=20"
+    assert renamed.name == "round2024+neighbour_radius_m=20,neighbour_k=5"       # declared order
     stored = {**ROUND.to_dict(), "neighbor_k": 7}
     del stored["neighbour_k"]
     assert Protocol.from_dict(stored) == ROUND.replace(neighbour_k=7)
