@@ -12,6 +12,10 @@ column, same lane) at t, predicted at constant velocity (its last history interv
 `protocol.grid_range_m` bounds how far ahead one can be seen. With option ``leader=idm`` the leader
 is instead rolled forward by the same IDM behind its own leader (the next vehicle ahead in that
 column, at constant velocity), one level deep; a leader without one follows the no-leader rule.
+With option ``desired_gap=current`` each follower's desired gap s* is scaled by a factor c fixed at
+t, so that its IDM acceleration at t is zero (c = s sqrt(1 - (v / v0)^4) / s*, the free term
+floored at FREE_FLOOR): a driver keeps the gap it keeps now, and responds only to how the gap and
+the speeds change from there (with the default ``fitted`` every driver wants the fitted s*).
 Integration: SUBSTEPS ballistic steps per window step (v clipped at 0, s floored at MIN_GAP_M);
 the acceleration is floored at -MAX_BRAKE_MS2.
 
@@ -47,6 +51,7 @@ from benchmark.options import Option
 SUBSTEPS = 4
 MIN_GAP_M = 0.1
 MAX_BRAKE_MS2 = 9.0
+FREE_FLOOR = 0.01      # desired_gap=current: a driver at or above v0 is treated as at 0.995 v0
 
 
 @dataclass(frozen=True)
@@ -109,48 +114,72 @@ def ego_speeds(hist: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 # ----------------------------------------------------------------------------- dynamics
 
-def idm_acceleration(v, gap, dv, has_leader, p: IDMParams):
-    """IDM acceleration (m/s^2) at speed v, gap to the leader, approach rate dv = v - vL."""
+def desired_gap(v, dv, p: IDMParams):
+    """The IDM's desired gap s* (m) at speed v and approach rate dv = v - vL."""
+    return p.s0 + np.maximum(0.0, v * p.T + v * dv / (2.0 * np.sqrt(p.a * p.b)))
+
+
+def idm_acceleration(v, gap, dv, has_leader, p: IDMParams, gap_scale=None):
+    """IDM acceleration (m/s^2) at speed v, gap to the leader, approach rate dv = v - vL; gap_scale
+    (B,) multiplies the desired gap (`equilibrium_gap_scale`), None leaves it as fitted."""
     free = 1.0 - (np.maximum(v, 0.0) / p.v0) ** 4
-    s_star = p.s0 + np.maximum(0.0, v * p.T + v * dv / (2.0 * np.sqrt(p.a * p.b)))
+    s_star = desired_gap(v, dv, p)
+    if gap_scale is not None:
+        s_star = gap_scale * s_star
     interaction = np.where(has_leader, (s_star / np.maximum(gap, MIN_GAP_M)) ** 2, 0.0)
     return np.maximum(p.a * (free - interaction), -MAX_BRAKE_MS2)
 
 
+def equilibrium_gap_scale(v, gap, v_ahead, has_ahead, p: IDMParams) -> np.ndarray:
+    """(B,) factor c on the desired gap that makes the IDM acceleration zero at this state:
+    a [1 - (v / v0)^4 - (c s* / s)^2] = 0, the free term floored at FREE_FLOOR; 1 without a leader."""
+    free = np.maximum(1.0 - (np.maximum(v, 0.0) / p.v0) ** 4, FREE_FLOOR)
+    gap = np.where(has_ahead, np.maximum(gap, MIN_GAP_M), 1.0)
+    scale = gap * np.sqrt(free) / desired_gap(v, v - v_ahead, p)
+    return np.where(has_ahead, scale, 1.0)
+
+
 def idm_rollout(v0, has_leader, gap0, leader_speed, p: IDMParams, dt: float, steps: int,
-                no_leader: str = "idm", second=None) -> np.ndarray:
+                no_leader: str = "idm", second=None, gap_rule: str = "fitted") -> np.ndarray:
     """(B, T) ego longitudinal positions at the window steps from y = 0, speed v0 (B,) at t.
 
     no_leader: "idm" (free-road IDM) or "cv" (constant velocity) for samples without a leader.
     second: None (the leader keeps constant velocity) or (has (B,), gap (B,) m from the ego,
     speed (B,) m/s) of the leader's own leader, which keeps constant velocity while the leader
-    follows it by the same IDM (and the no-leader rule where it has none)."""
+    follows it by the same IDM (and the no-leader rule where it has none).
+    gap_rule: "fitted" (every follower wants s*) or "current" (each follower's s* scaled by
+    `equilibrium_gap_scale` at t, the ego's and, one level deep, the leader's)."""
     h = dt / SUBSTEPS
     v = np.asarray(v0, dtype=np.float64).copy()
     y = np.zeros_like(v)
     leader = np.where(has_leader, gap0, 0.0).astype(np.float64)
     vl = np.asarray(leader_speed, dtype=np.float64).copy()
+    scale = scale_l = None
+    if gap_rule == "current":
+        scale = equilibrium_gap_scale(v, leader, vl, has_leader, p)
     if second is not None:
         has2 = np.asarray(second[0], bool) & np.asarray(has_leader, bool)
         ahead = np.where(has2, second[1], 0.0).astype(np.float64)
         v2 = np.asarray(second[2], dtype=np.float64)
+        if gap_rule == "current":
+            scale_l = equilibrium_gap_scale(vl, ahead - leader, v2, has2, p)
     out = np.empty((len(v), steps))
     for step in range(steps):
         for _ in range(SUBSTEPS):
-            acc = _step_acceleration(v, leader - y, vl, has_leader, p, no_leader)
+            acc = _step_acceleration(v, leader - y, vl, has_leader, p, no_leader, scale)
             v, y = _advance(v, y, acc, h)
             if second is None:
                 leader = leader + vl * h
             else:
-                acc_l = _step_acceleration(vl, ahead - leader, v2, has2, p, no_leader)
+                acc_l = _step_acceleration(vl, ahead - leader, v2, has2, p, no_leader, scale_l)
                 vl, leader = _advance(vl, leader, np.where(has_leader, acc_l, 0.0), h)
                 ahead = ahead + v2 * h
         out[:, step] = y
     return out
 
 
-def _step_acceleration(v, gap, v_ahead, has_ahead, p: IDMParams, no_leader: str):
-    acc = idm_acceleration(v, gap, v - v_ahead, has_ahead, p)
+def _step_acceleration(v, gap, v_ahead, has_ahead, p: IDMParams, no_leader: str, gap_scale=None):
+    acc = idm_acceleration(v, gap, v - v_ahead, has_ahead, p, gap_scale)
     return np.where(has_ahead, acc, 0.0) if no_leader == "cv" else acc
 
 
@@ -161,10 +190,10 @@ def _advance(v, y, acc, h):
 
 
 def predict_mean(hist, has, gap, speed, lane_centres, p: IDMParams, dt: float, steps: int,
-                 no_leader: str = "idm", second=None) -> np.ndarray:
-    """(B, T, 2) mean future positions relative to the ego at t (second: `idm_rollout`)."""
+                 no_leader: str = "idm", second=None, gap_rule: str = "fitted") -> np.ndarray:
+    """(B, T, 2) mean future positions relative to the ego at t (second, gap_rule: `idm_rollout`)."""
     vx, vy = ego_speeds(hist, dt)
-    lon = idm_rollout(vy, has, gap, speed, p, dt, steps, no_leader, second)
+    lon = idm_rollout(vy, has, gap, speed, p, dt, steps, no_leader, second, gap_rule)
     c0 = lane_targets(lane_centres, len(hist))[:, 0]
     lat = lane_keeping_forecast(c0, vx, p.lat_tau, dt, steps)
     return np.stack([lat, lon], -1)
@@ -181,12 +210,14 @@ def _from_vector(theta, base: IDMParams) -> IDMParams:
 
 
 def fit_idm(v_ego, has, gap, speed, fut_y, fut_mask, dt: float, start: IDMParams = IDMParams(),
-            max_evals: int = 400, no_leader: str = "idm", second=None) -> tuple[IDMParams, float]:
+            max_evals: int = 400, no_leader: str = "idm", second=None,
+            gap_rule: str = "fitted") -> tuple[IDMParams, float]:
     """IDM parameters minimising the mean squared longitudinal error; (params, mse m^2)."""
     steps = fut_y.shape[1]
 
     def loss(theta):
-        pred = idm_rollout(v_ego, has, gap, speed, _from_vector(theta, start), dt, steps, no_leader, second)
+        pred = idm_rollout(v_ego, has, gap, speed, _from_vector(theta, start), dt, steps, no_leader, second,
+                           gap_rule)
         value = float(((pred - fut_y) ** 2)[fut_mask].mean())
         return value if np.isfinite(value) else 1e9
 
@@ -217,6 +248,9 @@ PROFILE_DEFAULTS = {"quick": {"fit_samples": 5000, "max_evals": 400},
 PROFILE_DEFAULTS["converge"] = PROFILE_DEFAULTS["paper"]
 NO_LEADER_RULES = ("idm", "cv")
 LEADER_MODELS = ("cv", "idm")
+GAP_RULES = ("fitted", "current")
+# options that shape the fitted state: a state saved under one value cannot be loaded under another
+STATE_OPTIONS = {"leader": "cv", "desired_gap": "fitted"}
 
 
 class IDM(SingleTrackPredictor):
@@ -230,12 +264,15 @@ class IDM(SingleTrackPredictor):
                     "no_leader": Option(str, choices=NO_LEADER_RULES, help="rule for samples without a leader "
                                         "(default: the one of the two fits better on the validation split)"),
                     "leader": Option(str, choices=LEADER_MODELS, help="how the leader moves: constant velocity "
-                                     "(default) or the same IDM behind its own leader")}
+                                     "(default) or the same IDM behind its own leader"),
+                    "desired_gap": Option(str, choices=GAP_RULES, help="every driver wants the fitted desired "
+                                          "gap (default), or each keeps its current gap (s* scaled per "
+                                          "sample so that its acceleration at t is zero)")}
     tiny_options = {"fit_samples": 64, "max_evals": 30}
 
     def __init__(self, context: FitContext):
         super().__init__(context)
-        self.settings = profile_settings(self, context, {k: dict(v, no_leader="", leader="cv")
+        self.settings = profile_settings(self, context, {k: dict(v, no_leader="", **STATE_OPTIONS)
                                                          for k, v in PROFILE_DEFAULTS.items()})
         self.no_leader = "idm"
 
@@ -267,8 +304,10 @@ class IDM(SingleTrackPredictor):
         fits = {}
         for rule in choices:
             params, lon_mse = fit_idm(vy, has, gap, speed, fut[..., 1], batch.fut_mask, self.dt,
-                                      max_evals=self.settings["max_evals"], no_leader=rule, second=second)
-            pred = idm_rollout(v_vy, v_has, v_gap, v_speed, params, self.dt, v_fut.shape[1], rule, v_second)
+                                      max_evals=self.settings["max_evals"], no_leader=rule, second=second,
+                                      gap_rule=self.settings["desired_gap"])
+            pred = idm_rollout(v_vy, v_has, v_gap, v_speed, params, self.dt, v_fut.shape[1], rule, v_second,
+                               self.settings["desired_gap"])
             fits[rule] = (params, lon_mse, float(((pred - v_fut) ** 2)[check.fut_mask].mean()))
         self.no_leader = min(fits, key=lambda rule: fits[rule][2])
         params, lon_mse, _ = fits[self.no_leader]
@@ -288,24 +327,25 @@ class IDM(SingleTrackPredictor):
     def mean(self, batch: Batch) -> np.ndarray:
         hist, has, gap, speed, lanes, second = self.inputs(batch)
         return predict_mean(hist, has, gap, speed, lanes, self.params, self.dt, self.context.protocol.fut_len,
-                            self.no_leader, second)
+                            self.no_leader, second, self.settings["desired_gap"])
 
     def report(self) -> dict:
         if self.params is None:
             return {}
-        # the leader model enters the report only when it is not the default constant velocity, so
-        # the reports of results from before the option existed are what the code writes today
-        leader = {"leader": self.settings["leader"]} if self.settings["leader"] != "cv" else {}
-        return {"params": self.params.to_dict(), "delta": 4, "no_leader": self.no_leader, **leader,
+        # an option that shapes the state enters the report only when it is not its default, so the
+        # reports of results from before the option existed are what the code writes today
+        shaping = {k: self.settings[k] for k, default in STATE_OPTIONS.items() if self.settings[k] != default}
+        return {"params": self.params.to_dict(), "delta": 4, "no_leader": self.no_leader, **shaping,
                 "fit": dict(self.fit_report), "sigma_m": self.sigma.tolist(), "rho": self.rho.tolist()}
 
     def get_state(self) -> dict:
-        return self.state(no_leader=self.no_leader, leader=self.settings["leader"])
+        return self.state(no_leader=self.no_leader, **{k: self.settings[k] for k in STATE_OPTIONS})
 
     def set_state(self, state: dict) -> None:
-        saved = state.get("leader", "cv")
-        if saved != self.settings["leader"]:
-            raise BenchError(f"{self.name}: state saved with leader={saved}, this predictor has "
-                             f"leader={self.settings['leader']}")
+        for option, default in STATE_OPTIONS.items():
+            saved = state.get(option, default)
+            if saved != self.settings[option]:
+                raise BenchError(f"{self.name}: state saved with {option}={saved}, this predictor has "
+                                 f"{option}={self.settings[option]}")
         self.restore(state, IDMParams)
         self.no_leader = state["no_leader"]

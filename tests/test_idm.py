@@ -8,6 +8,7 @@ import pytest
 from baselines.idm import (
     IDM,
     IDMParams,
+    equilibrium_gap_scale,
     fit_idm,
     fit_lat_tau,
     idm_acceleration,
@@ -194,3 +195,98 @@ def test_predictor_with_the_leader_one_level_deep():
 def test_unknown_leader_model_is_one_clear_error():
     with pytest.raises(BenchError, match="option leader=ca: expected one of cv, idm"):
         IDM(FitContext(PROTOCOL, options={"leader": "ca"}))
+
+
+# ----------------------------------------------------------------------------- desired_gap=current
+
+def test_current_gap_keeps_a_follower_at_its_leaders_speed_at_any_gap():
+    p = IDMParams(v0=30.0, T=1.2, s0=4.0, a=1.2, b=2.0)
+    gap = np.array([8.0, 30.0, 120.0])
+    v = np.full(3, 15.0)
+    cv = 15.0 * DT * np.arange(1, 26)
+    current = idm_rollout(v, np.ones(3, bool), gap, v, p, DT, 25, gap_rule="current")
+    np.testing.assert_allclose(current, np.broadcast_to(cv, (3, 25)), rtol=0, atol=1e-9)
+    fitted = idm_rollout(v, np.ones(3, bool), gap, v, p, DT, 25)
+    assert fitted[0, -1] < cv[-1] - 1.0 and fitted[2, -1] > cv[-1] + 1.0     # not a trivial case
+
+
+def test_current_gap_scale_zeroes_the_acceleration_at_t():
+    p = IDMParams(v0=30.0, T=1.2, s0=4.0, a=1.2, b=2.0)
+    rng = np.random.default_rng(1)
+    v, gap, vl = rng.uniform(0, 29, 50), rng.uniform(2, 80, 50), rng.uniform(0, 30, 50)
+    has = rng.random(50) < 0.8
+    scale = equilibrium_gap_scale(v, gap, vl, has, p)
+    s_star = p.s0 + np.maximum(0.0, v * p.T + v * (v - vl) / (2 * np.sqrt(p.a * p.b)))
+    np.testing.assert_allclose(scale[has], gap[has] * np.sqrt(1 - (v[has] / p.v0) ** 4) / s_star[has], rtol=1e-12)
+    assert (scale[~has] == 1.0).all()
+    acc = idm_acceleration(v, gap, v - vl, has, p, scale)
+    np.testing.assert_allclose(acc[has], 0.0, atol=1e-12)
+    # at or above v0 the free term is floored, so the scale stays positive and finite
+    fast = equilibrium_gap_scale(np.array([30.0, 40.0]), np.array([50.0, 50.0]), np.array([30.0, 40.0]),
+                                 np.ones(2, bool), p)
+    assert np.isfinite(fast).all() and (fast > 0).all()
+
+
+def scaled_pair_ode(p: IDMParams, v_leader: float, scale: float):
+    """d/dt of (y ego, v ego) behind a constant-speed leader, desired gap scaled by `scale`."""
+    def rhs(t, z, gap0):
+        y, v = z
+        gap = gap0 + v_leader * t - y
+        return [v, idm_acceleration(np.array([v]), np.array([gap]), np.array([v - v_leader]), np.array([True]),
+                                    p, np.array([scale]))[0]]
+    return rhs
+
+
+def test_current_gap_converges_to_scipy_integration_behind_a_slower_leader(monkeypatch):
+    from scipy.integrate import solve_ivp
+
+    import baselines.idm
+
+    p = IDMParams(v0=30.0, T=1.2, s0=4.0, a=1.2, b=2.0)
+    v, gap, vl = 20.0, 40.0, 14.0
+    scale = (gap * np.sqrt(1 - (v / p.v0) ** 4)) / (p.s0 + v * p.T + v * (v - vl) / (2 * np.sqrt(p.a * p.b)))
+    times = DT * np.arange(1, PROTOCOL.fut_len + 1)
+    ref = solve_ivp(scaled_pair_ode(p, vl, scale), (0, times[-1]), [0.0, v], t_eval=times, args=(gap,),
+                    rtol=1e-10, atol=1e-10)
+
+    def rollout():
+        return idm_rollout(np.array([v]), np.array([True]), np.array([gap]), np.array([vl]), p, DT,
+                           PROTOCOL.fut_len, gap_rule="current")[0]
+
+    y = rollout()
+    error = np.abs(y - ref.y[0]).max()
+    assert error < 0.15
+    monkeypatch.setattr(baselines.idm, "SUBSTEPS", 40)
+    assert np.abs(rollout() - ref.y[0]).max() < error / 7                 # first order in the substep
+    assert y[-1] < v * times[-1] - 1.0 and (y < gap + vl * times).all()    # it slows, behind the leader
+
+
+def test_current_gap_fit_recovers_what_the_data_determine():
+    """Under desired_gap=current a common factor k on s0 and T (b divided by k^2) leaves every
+    forecast unchanged, so the fit can recover v0, a, T / s0 and s0 sqrt(b), not s0 itself."""
+    rng = np.random.default_rng(3)
+    v, has, gap = rng.uniform(5, 32, 600), rng.random(600) < 0.6, rng.uniform(8, 60, 600)
+    vl = np.clip(v + rng.normal(0, 4, 600), 0, None)
+    fut = idm_rollout(v, has, gap, vl, TRUTH, DT, PROTOCOL.fut_len, gap_rule="current")
+    fitted, mse = fit_idm(v, has, gap, vl, fut, np.ones(fut.shape, bool), DT, max_evals=600, gap_rule="current")
+    assert mse < 1e-6
+    assert fitted.v0 == pytest.approx(TRUTH.v0, rel=1e-3) and fitted.a == pytest.approx(TRUTH.a, rel=1e-3)
+    assert fitted.T / fitted.s0 == pytest.approx(TRUTH.T / TRUTH.s0, rel=1e-3)
+    assert fitted.s0 * np.sqrt(fitted.b) == pytest.approx(TRUTH.s0 * np.sqrt(TRUTH.b), rel=1e-3)
+    k = 1.7
+    other = IDMParams(v0=TRUTH.v0, T=k * TRUTH.T, s0=k * TRUTH.s0, a=TRUTH.a, b=TRUTH.b / k ** 2)
+    np.testing.assert_allclose(idm_rollout(v, has, gap, vl, other, DT, 25, gap_rule="current"), fut, atol=1e-9)
+
+
+def test_predictor_with_the_current_gap():
+    batch = synthetic_batch(300, PROTOCOL, seed=2)
+    options = {"fit_samples": 200, "max_evals": 30, "desired_gap": "current"}
+    model = IDM(FitContext(PROTOCOL, options=options)).fit(ArraySampleSet(batch), ArraySampleSet(batch))
+    sample = ArraySampleSet(batch).gather(np.arange(20))
+    model.predict(sample).validate(n=20, steps=PROTOCOL.fut_len)
+    assert model.report()["desired_gap"] == "current"
+    plain = IDM(FitContext(PROTOCOL, options={"fit_samples": 200, "max_evals": 30}))
+    with pytest.raises(BenchError, match="desired_gap=current"):
+        plain.set_state(model.get_state())
+    with pytest.raises(BenchError, match="option desired_gap=now: expected one of fitted, current"):
+        IDM(FitContext(PROTOCOL, options={"desired_gap": "now"}))
