@@ -36,7 +36,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from baselines.idm import ego_speeds, fit_lat_tau, leader_track
-from baselines.immkf_road import lane_keeping_forecast, lane_targets, subsample
+from baselines.immkf_road import lane_keeping_forecast, lane_targets, profile_settings, subsample
 from baselines.spread import SingleTrackPredictor
 from benchmark.contracts import Batch, FitContext, SampleSet
 from benchmark.errors import BenchError
@@ -151,10 +151,8 @@ class Newell(SingleTrackPredictor):
 
     def __init__(self, context: FitContext):
         super().__init__(context)
-        if context.profile not in PROFILE_FIT_SAMPLES:
-            raise BenchError(f"{self.name}: unknown profile '{context.profile}'; valid: "
-                             f"{', '.join(PROFILE_FIT_SAMPLES)}")
-        self.fit_samples = int(context.options.get("fit_samples", PROFILE_FIT_SAMPLES[context.profile]))
+        defaults = {profile: {"fit_samples": samples} for profile, samples in PROFILE_FIT_SAMPLES.items()}
+        self.fit_samples = profile_settings(self, context, defaults)["fit_samples"]
 
     def inputs(self, batch: Batch):
         has, track = leader_track(batch, self.context.protocol)
