@@ -210,6 +210,16 @@ def test_current_gap_keeps_a_follower_at_its_leaders_speed_at_any_gap():
     assert fitted[0, -1] < cv[-1] - 1.0 and fitted[2, -1] > cv[-1] + 1.0     # not a trivial case
 
 
+def test_current_gap_keeps_a_platoon_at_one_speed_one_level_deep():
+    p = IDMParams(v0=30.0, T=1.2, s0=4.0, a=1.2, b=2.0)
+    v, gap, gap2 = np.full(2, 18.0), np.array([9.0, 40.0]), np.array([20.0, 120.0])
+    second = (np.ones(2, bool), gap2, v)
+    y = idm_rollout(v, np.ones(2, bool), gap, v, p, DT, 25, second=second, gap_rule="current")
+    np.testing.assert_allclose(y, np.broadcast_to(18.0 * DT * np.arange(1, 26), (2, 25)), rtol=0, atol=1e-9)
+    fitted = idm_rollout(v, np.ones(2, bool), gap, v, p, DT, 25, second=second)
+    assert np.abs(fitted - y).max() > 1.0                      # the fitted gap moves both platoons
+
+
 def test_current_gap_scale_zeroes_the_acceleration_at_t():
     p = IDMParams(v0=30.0, T=1.2, s0=4.0, a=1.2, b=2.0)
     rng = np.random.default_rng(1)
