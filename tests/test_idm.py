@@ -174,18 +174,20 @@ def test_predictor_fits_on_batches_and_reports_json():
     assert "leader" not in report and "second_leader_fraction" not in report["fit"]
 
 
-def test_predictor_with_the_leader_one_level_deep():
+@pytest.mark.parametrize("option, value", [("leader", "idm"), ("desired_gap", "current")])
+def test_predictor_with_an_option_that_shapes_its_state(option, value):
     batch = synthetic_batch(300, PROTOCOL, seed=2)
-    options = {"fit_samples": 200, "max_evals": 30, "leader": "idm"}
+    options = {"fit_samples": 200, "max_evals": 30, option: value}
     model = IDM(FitContext(PROTOCOL, options=options)).fit(ArraySampleSet(batch), ArraySampleSet(batch))
     sample = ArraySampleSet(batch).gather(np.arange(20))
     model.predict(sample).validate(n=20, steps=PROTOCOL.fut_len)
     report = model.report()
-    assert report["leader"] == "idm"
-    assert 0 <= report["fit"]["second_leader_fraction"] <= report["fit"]["leader_fraction"]
+    assert report[option] == value
+    if option == "leader":
+        assert 0 <= report["fit"]["second_leader_fraction"] <= report["fit"]["leader_fraction"]
     state = model.get_state()
     plain = IDM(FitContext(PROTOCOL, options={"fit_samples": 200, "max_evals": 30}))
-    with pytest.raises(BenchError, match="leader=idm"):
+    with pytest.raises(BenchError, match=f"{option}={value}"):
         plain.set_state(state)
     again = IDM(FitContext(PROTOCOL, options=options))
     again.set_state(state)
@@ -288,15 +290,6 @@ def test_current_gap_fit_recovers_what_the_data_determine():
     np.testing.assert_allclose(idm_rollout(v, has, gap, vl, other, DT, 25, gap_rule="current"), fut, atol=1e-9)
 
 
-def test_predictor_with_the_current_gap():
-    batch = synthetic_batch(300, PROTOCOL, seed=2)
-    options = {"fit_samples": 200, "max_evals": 30, "desired_gap": "current"}
-    model = IDM(FitContext(PROTOCOL, options=options)).fit(ArraySampleSet(batch), ArraySampleSet(batch))
-    sample = ArraySampleSet(batch).gather(np.arange(20))
-    model.predict(sample).validate(n=20, steps=PROTOCOL.fut_len)
-    assert model.report()["desired_gap"] == "current"
-    plain = IDM(FitContext(PROTOCOL, options={"fit_samples": 200, "max_evals": 30}))
-    with pytest.raises(BenchError, match="desired_gap=current"):
-        plain.set_state(model.get_state())
+def test_unknown_gap_rule_is_one_clear_error():
     with pytest.raises(BenchError, match="option desired_gap=now: expected one of fitted, current"):
         IDM(FitContext(PROTOCOL, options={"desired_gap": "now"}))
