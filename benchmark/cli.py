@@ -116,6 +116,9 @@ def cmd_sweep(args):
 
 
 def cmd_list(args):
+    if args.options and args.kind != "models":
+        raise BenchError(f"bench list {args.kind}: --options lists the options of models only (bench list models "
+                         "--options)")
     if args.kind == "protocols":
         for name in registry.names("protocol"):
             proto = registry.protocol(name)
@@ -131,6 +134,22 @@ def cmd_list(args):
         if kind == "dataset" and not obj.available:
             line += f"  [unavailable: {obj.unavailable_reason}]"
         print(line)
+        if args.options:
+            print("\n".join(model_option_lines(name, obj)))
+
+
+def model_option_lines(name: str, model_class) -> list[str]:
+    """Indented lines under a model of `bench list models --options`: each option it declares, what
+    it takes and its help."""
+    declared = model_class.declared_options()
+    if declared is None:
+        return ["    options not declared: --set values are passed on unchecked"]
+    if not declared:
+        return ["    no options"]
+    width = max(map(len, declared))
+    return [f"    options (--set {name}.KEY=VALUE):"] + [
+        f"      {key:<{width}}  {option.describe()}" + (f"; {option.help}" if option.help else "")
+        for key, option in declared.items()]
 
 
 def cmd_leaderboard(args):
@@ -370,6 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ls = sub.add_parser("list", help="list registered models, datasets or protocols")
     ls.add_argument("kind", choices=("models", "datasets", "protocols"))
+    ls.add_argument("--options", action="store_true",
+                    help="with models: each model's options (--set MODEL.key=value), what they take and their help")
     ls.set_defaults(func=cmd_list)
 
     lb = sub.add_parser("leaderboard", help="render stored results as Markdown and LaTeX tables")

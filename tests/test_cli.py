@@ -83,3 +83,30 @@ def test_list_protocols_prints_parameters(capsys):
     assert main(["list", "protocols"]) == 0
     out = capsys.readouterr().out
     assert "deo2018" in out and "grid_cell_m = 4.572" in out
+
+
+def test_list_models_with_options_shows_every_declared_option(capsys):
+    from benchmark import registry
+
+    assert main(["list", "models", "--options"]) == 0
+    out = capsys.readouterr().out
+    blocks = {}
+    for line in out.splitlines():
+        if not line.startswith(" "):
+            current = line.split()[0]
+            blocks[current] = []
+        else:
+            blocks[current].append(line.strip())
+    assert set(blocks) == set(registry.names("model"))
+    for name, lines in blocks.items():
+        declared = registry.load("model", name).declared_options()
+        listed = [line.split()[0] for line in lines[1:]] if declared else []
+        assert listed == list(declared or {}), name
+    assert any(line.startswith("desired_gap") and "one of fitted, current" in line for line in blocks["idm"])
+    assert blocks["idm"][0] == "options (--set idm.KEY=VALUE):"
+
+
+def test_list_options_of_datasets_is_one_clear_error(capsys):
+    assert main(["list", "datasets", "--options"]) == 2
+    err = capsys.readouterr().err
+    assert "--options lists the options of models only" in err and err.count("\n") == 1
