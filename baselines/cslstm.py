@@ -226,8 +226,10 @@ class SocialLSTMPredictor(TorchPredictor):
     """
 
     option_defaults: ClassVar[dict] = {"hidden_scale": 1.0, "length_unit_m": 10.0}
-    option_specs: ClassVar[dict] = {"hidden_scale": Option(float, low=0, above=True),
-                                    "length_unit_m": Option(float, low=0, above=True)}
+    option_specs: ClassVar[dict] = {
+        "hidden_scale": Option(float, low=0, above=True, help="factor on every published layer size"),
+        "length_unit_m": Option(float, low=0, above=True, help="unit in which positions enter and leave the "
+                                "network, metres")}
     tiny_options: ClassVar[dict] = dict(TorchPredictor.tiny_options, hidden_scale="0.25")
     pooling: str = "conv"
     maneuvers: bool = False

@@ -113,10 +113,16 @@ class BAT(TorchPredictor):
     version = NETWORK_VERSION
     option_defaults = {"radius_ft": 25.0, "graph": "scene", "output_frame": "polar", "neighbour_behaviour": True,
                        "loss": "nll+rmse", **_SIZE_DEFAULTS}
-    option_specs = {"radius_ft": Option(float, low=0), **{name: Option(int, low=1) for name in _SIZE_DEFAULTS},
-                    "graph": Option(str, choices=GRAPH_RULES), "output_frame": Option(str, choices=OUTPUT_FRAMES),
-                    "neighbour_behaviour": Option(bool), "loss": Option(str, choices=LOSSES),
-                    **{alias: Option(bool, help="alias of neighbour_behaviour") for alias in OPTION_ALIASES}}
+    option_specs = {
+        "radius_ft": Option(float, low=0, help="behaviour-graph distance threshold in feet (paper 25; Fig. 2: 0, "
+                            "25, 50)"),
+        **{name: Option(int, low=1, help="layer size (bat.model.BATConfig)") for name in _SIZE_DEFAULTS},
+        "graph": Option(str, choices=GRAPH_RULES, help="scene: every vehicle of the frame (the paper); grid: the "
+                        "ego's grid neighbours (first implementation)"),
+        "output_frame": Option(str, choices=OUTPUT_FRAMES, help="Gaussians over (rho, theta) (the paper) or (x, y)"),
+        "neighbour_behaviour": Option(bool, help="the neighbours' behaviour features enter their encodings"),
+        "loss": Option(str, choices=LOSSES, help="training loss: NLL plus RMSE (the paper) or plus MSE"),
+        **{alias: Option(bool, help="alias of neighbour_behaviour") for alias in OPTION_ALIASES}}
     # small layers for the registry-driven contract check (benchmark.testing.check_predictor)
     tiny_options = {**TorchPredictor.tiny_options, "position_embedding": "8", "behaviour_embedding": "4",
                     "behaviour_hidden": "6", "interaction_hidden": "10", "position_hidden": "12",
