@@ -51,7 +51,7 @@ from benchmark.options import Option
 SUBSTEPS = 4
 MIN_GAP_M = 0.1
 MAX_BRAKE_MS2 = 9.0
-FREE_FLOOR = 0.01      # desired_gap=current: a driver at or above v0 is treated as at 0.995 v0
+FREE_FLOOR = 0.01      # desired_gap=current: a driver at or above v0 is treated as at 0.9975 v0
 
 
 @dataclass(frozen=True)
