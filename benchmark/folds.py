@@ -158,7 +158,10 @@ class FoldsAnalysis(Analysis):
 
         if args.bootstrap < 1:
             raise BenchError(f"--bootstrap {args.bootstrap}: expected at least 1 draw")
-        pooled = pool_folds(load_results(Path(args.runs)))
+        runs = Path(args.runs)
+        if not runs.is_dir():
+            raise BenchError(f"{runs}: no such directory (expected stored results from `bench run`)")
+        pooled = pool_folds(load_results(runs))
         if not pooled:
             raise BenchError(f"{args.runs}: no stored result has split_folds > 1 (run `bench run --set split_folds=5 "
                              "--set split_fold=k` for k = 0..4)")

@@ -86,6 +86,12 @@ def test_a_missing_fold_is_named_and_the_cli_says_so_in_one_line(ngsim_dir, tmp_
     assert len(err) == 1 and "missing: 2, 4" in err[0]
 
 
+def test_a_missing_runs_directory_gets_one_line(tmp_path, capsys):
+    assert main(["analyze", "folds", "--runs", str(tmp_path / "absent")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "absent: no such directory" in err[0]
+
+
 def test_a_vehicle_in_two_folds_test_parts_is_refused(ngsim_dir, tmp_path):
     results = run_folds(ngsim_dir, tmp_path / "runs")
     rows = results[1]["per_vehicle"]["rows"] + results[0]["per_vehicle"]["rows"][:1]
