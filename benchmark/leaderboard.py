@@ -383,17 +383,19 @@ def _rmse(sq_sum, count, columns, rule):
     return np.apply_along_axis(lambda row: metrics.at_horizons(row, columns, rule), -1, per_step)
 
 
-def seed_bootstrap(results: list[dict], n_boot: int = 1000, seed: int = BOOT_SEED, level: float = LEVEL):
+def seed_bootstrap(results: list[dict], n_boot: int = 1000, seed: int = BOOT_SEED, level: float = LEVEL,
+                   subset: str | None = None):
     """Mean horizon RMSE over the seeds of one configuration, with a two-level percentile bootstrap
     interval: per draw, the S seeds are resampled with replacement, then the V test vehicles (one
     weight vector shared by the drawn seeds), and the draw is the mean over the drawn seeds of each
-    one's RMSE under those vehicle weights. Returns (mean, low, high), each (H,)."""
+    one's RMSE under those vehicle weights. Over the whole test set, or maneuver `subset` (its
+    vehicles' sums). Returns (mean, low, high), each (H,)."""
     import numpy as np
 
     from benchmark import metrics
 
-    _, sq, count, columns, rule = vehicle_table(results)
-    mean = np.mean([r["splits"]["overall"]["rmse_m"] for r in results], axis=0, dtype=float)
+    _, sq, count, columns, rule = vehicle_table(results, subset)
+    mean = np.mean([r["splits"][subset or "overall"]["rmse_m"] for r in results], axis=0, dtype=float)
     rng = np.random.default_rng(seed)
     n_seeds, n_veh = sq.shape[0], sq.shape[1]
     draws = np.empty((n_boot, len(columns)))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bat import figures, suites
@@ -47,12 +48,43 @@ def test_threshold_figure_is_registered_and_uses_radius_options_and_the_default(
 def test_threshold_figure_needs_two_thresholds(tmp_path):
     with pytest.raises(BenchError, match="at least two radius_ft values.*found: 50"):
         figures.plot_threshold([make_result("bat", {"radius_ft": "50"}), make_result("cv")], tmp_path / "t")
-    with pytest.raises(BenchError, match="two bat results with radius_ft = 0"):
-        figures.plot_threshold([make_result("bat", {"radius_ft": "0"}),
+    with pytest.raises(BenchError, match="two bat results with radius_ft = 0 and seed 1"):
+        figures.plot_threshold([make_result("bat", {"radius_ft": "0"}, seed=1), make_result("bat"),
                                 make_result("bat", {"radius_ft": 0}, seed=1)], tmp_path / "t")
-    with pytest.raises(BenchError, match="differ in more than radius_ft"):
+    with pytest.raises(BenchError, match="differ in more than radius_ft and seed"):
         figures.plot_threshold([make_result("bat", {"radius_ft": "0"}),
-                                make_result("bat", {"radius_ft": "50"}, seed=1)], tmp_path / "t")
+                                make_result("bat", {"radius_ft": "50", "epochs": "3"})], tmp_path / "t")
+
+
+def test_threshold_figure_draws_a_threshold_with_seeds_as_their_mean(tmp_path, monkeypatch):
+    """Three seeds of the default threshold: one bar per horizon at the mean over the seeds with the
+    seed-aware leaderboard's two-level interval; the one-seed threshold keeps its vehicle interval."""
+    from benchmark.leaderboard import seed_bootstrap
+    from tests.test_leaderboard_seeds import BAT
+
+    seeds = [dict(r, model_options={}, train_fraction=1.0) for r in BAT]
+    single = dict(seeds[1], model_options={"radius_ft": "0"}, splits={"overall": {
+        "n": [6, 4], "rmse_m": [1.0, 2.0], "rmse_ci95": [[0.8, 1.7], [1.3, 2.4]]}})
+    axes = []
+    real_subplots = figures.plt.subplots
+
+    def recording_subplots(*args, **kwargs):
+        fig, ax = real_subplots(*args, **kwargs)
+        axes.append(ax)
+        return fig, ax
+
+    monkeypatch.setattr(figures.plt, "subplots", recording_subplots)
+    assert_figure_files(figures.plot_threshold(seeds[::-1] + [single], tmp_path / "seeds"), "seeds")
+    bars = {c.get_label(): c for c in axes[0].containers if c.get_label().startswith("r = ")}
+    assert sorted(bars) == ["r = 0 ft (0.0 m), seed 1", "r = 25 ft (7.6 m), mean of 3 (0–2) seeds"]
+    mean, low, high = seed_bootstrap(BAT)
+    pooled = bars["r = 25 ft (7.6 m), mean of 3 (0–2) seeds"]
+    np.testing.assert_allclose([b.get_height() for b in pooled], mean)
+    expected = [np.mean([r["splits"]["overall"]["rmse_m"][h] for r in BAT]) for h in range(2)]
+    np.testing.assert_allclose(mean, expected)
+    np.testing.assert_allclose([b.get_height() for b in bars["r = 0 ft (0.0 m), seed 1"]], [1.0, 2.0])
+    np.testing.assert_allclose(figures.threshold_bar(seeds, "overall"), [mean, low, high])
+    np.testing.assert_allclose(figures.threshold_bar([single], "overall"), [[1.0, 2.0], [0.8, 1.7], [1.3, 2.4]])
 
 
 def test_core_modules_that_held_bat_code_import_nothing_from_bat():

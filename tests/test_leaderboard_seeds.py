@@ -226,6 +226,14 @@ def test_paired_differences_on_the_maneuver_subsets():
     assert keep == cv_overall.split("|")[3:5]
 
 
+def test_seed_bootstrap_on_a_subset_reads_the_subset_vehicles_sums():
+    bat = [with_subsets(r, [[4.0 + r["seed"], 9.0], [1.0, 9.0 - r["seed"]]]) for r in BAT]
+    only_left = [dict(r, per_vehicle=r["per_vehicle_subsets"]["left"]) for r in bat]
+    np.testing.assert_array_equal(np.array(seed_bootstrap(bat, n_boot=100, subset="left")),
+                                  np.array(seed_bootstrap(only_left, n_boot=100)))
+    assert not np.array_equal(seed_bootstrap(bat, n_boot=100, subset="left")[1], seed_bootstrap(bat, n_boot=100)[1])
+
+
 def test_paired_subsets_are_left_out_with_a_note_for_results_without_their_sums():
     text = render_group([with_subsets(r, [[1.0, 1.0], [1.0, 1.0]]) for r in BAT] + [CV], "md", reference="bat",
                         n_boot=50)
