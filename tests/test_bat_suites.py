@@ -14,7 +14,7 @@ from benchmark import registry
 from benchmark.errors import BenchError
 from benchmark.reproduce import suite_configs
 from benchmark.runner import RunConfig
-from tests.test_plots import assert_figure_files, make_result
+from tests.test_plots import assert_figure_files, make_result, record_axes
 
 
 def test_bat_suites_are_registered_and_run_bat_under_bat2024():
@@ -65,15 +65,7 @@ def test_threshold_figure_draws_a_threshold_with_seeds_as_their_mean(tmp_path, m
     seeds = [dict(r, model_options={}, train_fraction=1.0) for r in BAT]
     single = dict(seeds[1], model_options={"radius_ft": "0"}, splits={"overall": {
         "n": [6, 4], "rmse_m": [1.0, 2.0], "rmse_ci95": [[0.8, 1.7], [1.3, 2.4]]}})
-    axes = []
-    real_subplots = figures.plt.subplots
-
-    def recording_subplots(*args, **kwargs):
-        fig, ax = real_subplots(*args, **kwargs)
-        axes.append(ax)
-        return fig, ax
-
-    monkeypatch.setattr(figures.plt, "subplots", recording_subplots)
+    axes = record_axes(monkeypatch)
     assert_figure_files(figures.plot_threshold(seeds[::-1] + [single], tmp_path / "seeds"), "seeds")
     bars = {c.get_label(): c for c in axes[0].containers if c.get_label().startswith("r = ")}
     assert sorted(bars) == ["r = 0 ft (0.0 m), seed 1", "r = 25 ft (7.6 m), mean of 3 (0–2) seeds"]

@@ -25,6 +25,20 @@ def make_result(model="cv", options=None, rmse=(0.5, 1.2, 2.0, 3.0, 4.2), seed=0
             "splits": {name: split for name in ("overall", "keep", "merge", "left", "right")}}
 
 
+def record_axes(monkeypatch) -> list:
+    """The axes of every figure made by `plt.subplots` from now on, in order (to read what was drawn)."""
+    axes = []
+    real_subplots = plt.subplots
+
+    def recording_subplots(*args, **kwargs):
+        fig, ax = real_subplots(*args, **kwargs)
+        axes.append(ax)
+        return fig, ax
+
+    monkeypatch.setattr(plt, "subplots", recording_subplots)
+    return axes
+
+
 def cell(lane_col, offset_cells):
     """Flat grid index of lane column (0 left, 1 same, 2 right) and cell offset from the ego (-6..6)."""
     return lane_col * 13 + 6 + offset_cells
@@ -203,15 +217,7 @@ def test_plot_rmse_pools_seeds_with_the_two_level_band(tmp_path, monkeypatch):
     from benchmark.leaderboard import seed_bootstrap
     from tests.test_leaderboard_seeds import BAT, CV
 
-    axes = []
-    real_subplots = plots.plt.subplots
-
-    def recording_subplots(*args, **kwargs):
-        fig, ax = real_subplots(*args, **kwargs)
-        axes.append(ax)
-        return fig, ax
-
-    monkeypatch.setattr(plots.plt, "subplots", recording_subplots)
+    axes = record_axes(monkeypatch)
     assert_figure_files(plots.plot_rmse(BAT + [CV], tmp_path / "seeds"), "seeds")
     lines = {line.get_label(): line.get_ydata() for line in axes[0].get_lines()}
     assert sorted(lines) == ["bat, mean of 3 (0–2) seeds", "cv"]
