@@ -154,11 +154,9 @@ def model_option_lines(name: str, model_class) -> list[str]:
 
 def cmd_leaderboard(args):
     from benchmark.leaderboard import folder_references, write_leaderboards
-    from benchmark.results import load_results
+    from benchmark.results import load_results, require_runs_dir
 
-    runs = Path(args.runs)
-    if not runs.is_dir():
-        raise BenchError(f"{runs}: no such directory (expected stored results from `bench run`)")
+    runs = require_runs_dir(args.runs)
     results = load_results(runs)
     if not results:
         raise no_results(runs)

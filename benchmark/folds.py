@@ -154,14 +154,11 @@ class FoldsAnalysis(Analysis):
         parser.add_argument("--out", help="also write the table to OUT/folds.md")
 
     def run(self, args) -> list[Path]:
-        from benchmark.results import load_results
+        from benchmark.results import load_results, require_runs_dir
 
         if args.bootstrap < 1:
             raise BenchError(f"--bootstrap {args.bootstrap}: expected at least 1 draw")
-        runs = Path(args.runs)
-        if not runs.is_dir():
-            raise BenchError(f"{runs}: no such directory (expected stored results from `bench run`)")
-        pooled = pool_folds(load_results(runs))
+        pooled = pool_folds(load_results(require_runs_dir(args.runs)))
         if not pooled:
             raise BenchError(f"{args.runs}: no stored result has split_folds > 1 (run `bench run --set split_folds=5 "
                              "--set split_fold=k` for k = 0..4)")

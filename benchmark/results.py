@@ -11,7 +11,7 @@ import sys
 from importlib import metadata
 from pathlib import Path
 
-from benchmark.errors import BadInput
+from benchmark.errors import BadInput, BenchError
 from benchmark.files import atomic_write
 from benchmark.storage import write_error
 
@@ -179,6 +179,14 @@ def result_files(runs_dir: Path) -> list[Path]:
     """Every *.json below `runs_dir` except those inside stored predictions folders, sorted."""
     return sorted(p for p in Path(runs_dir).rglob("*.json")
                   if not any(part.endswith(".preds") for part in p.relative_to(runs_dir).parts[:-1]))
+
+
+def require_runs_dir(runs_dir: Path) -> Path:
+    """`runs_dir` as a Path; BenchError in one line when it is not a directory."""
+    runs_dir = Path(runs_dir)
+    if not runs_dir.is_dir():
+        raise BenchError(f"{runs_dir}: no such directory (expected stored results from `bench run`)")
+    return runs_dir
 
 
 def load_results(runs_dir: Path) -> list[dict]:
