@@ -231,23 +231,18 @@ def read_sweep_file(path) -> tuple[list[Cell], dict]:
 
 # -- planning ---------------------------------------------------------------------------------
 
-def _resolved(cell: Cell):
+def _resolved(cell: Cell, out, n_boot: int):
     """(adapter, protocol, data options, model options, trainer settings ({} for a model without
-    a trainer)) of `cell`; BenchError for a bad setting."""
+    a trainer)) of `cell`; BenchError for a bad setting. The settings are checked by the runner's
+    own `validate`, as `bench run` checks them, so a sweep refuses exactly what a run refuses."""
     from benchmark import registry
-    from benchmark.protocol import with_overrides
-    from benchmark.runner import sort_overrides
+    from benchmark.runner import validate
 
     model_cls = registry.model(cell.model)
     training = sys.modules.get("benchmark.training")      # loaded with any neural model; torch costs 3 CPU s
     if training is not None and cell.profile not in training.PROFILES:
         raise BenchError(f"unknown profile '{cell.profile}'; valid profiles: {', '.join(training.PROFILES)}")
-    adapter = registry.dataset(cell.dataset)
-    if not adapter.available:
-        raise BenchError(f"dataset '{cell.dataset}' is not available: {adapter.unavailable_reason}")
-    base = registry.protocol(cell.protocol)
-    proto_sets, data_options, model_options = sort_overrides(dict(cell.sets), [cell.model], adapter, base)
-    protocol = with_overrides(base, proto_sets)
+    protocol, adapter, data_options, model_options = validate(cell.run_config(out, n_boot, progress=False))
     settings = check_model_settings(model_cls, protocol, cell, model_options[cell.model])
     return adapter, protocol, data_options, model_options[cell.model], settings
 
@@ -278,7 +273,7 @@ def plan(sweep: Sweep, dry_run: bool = False) -> list[Plan]:
     fingerprints, plans = {}, []
     for cell in sweep.cells:
         try:
-            adapter, protocol, data_options, options, settings = _resolved(cell)
+            adapter, protocol, data_options, options, settings = _resolved(cell, sweep.out, sweep.n_boot)
         except BenchError as exc:
             raise BenchError(f"cell {cell.label()}: {exc}") from None
         cfg = cell.run_config(sweep.out, sweep.n_boot)
@@ -573,7 +568,7 @@ def prepare_indexes(plans: list[Plan], out, n_boot: int, progress: bool = True):
     for p in plans:
         if p.done:
             continue
-        adapter, protocol, data_options, _, _ = _resolved(p.cell)
+        adapter, protocol, data_options, _, _ = _resolved(p.cell, out, n_boot)
         shaping = {k: v for k, v in protocol.to_dict().items() if k not in SCORING_ONLY}
         ident = (p.cell.dataset, p.cell.data_dir, json.dumps([sorted(data_options.items()), shaping], sort_keys=True))
         if ident in seen:

@@ -120,12 +120,25 @@ def test_committed_ablation_sweep_file_leaves_the_full_bat_to_the_headline():
     assert settings["out"] == "leaderboards/runs"
 
 
-def test_committed_ablation_seed_sweep_file_adds_seeds_1_and_2_of_the_close_ablations():
-    cells, settings = read_sweep_file(ROOT / "leaderboards" / "sweeps" / "converge-ablations-seeds.toml")
-    got = sorted((c.model, c.seed, c.sets) for c in cells)
-    assert got == sorted((m, s, ()) for m in ("bat-cartesian", "bat-nobehavior", "bat-nopriority") for s in (1, 2))
+SEED_SWEEPS = {   # file -> its cells (model, sets, seed): seeds 1 and 2 of rows the headline sweep ran once
+    "converge-ablations-seeds.toml": [(m, (), s) for m in ("bat-cartesian", "bat-nobehavior", "bat-nopriority")
+                                      for s in (1, 2)],
+    "converge-threshold-seeds.toml": [("bat", (("bat.radius_ft", r),), s) for r in ("0", "50") for s in (1, 2)],
+    "converge-baselines-seeds.toml": [(m, (), s) for m in ("cslstm-m", "slstm") for s in (1, 2)],
+}
+
+
+@pytest.mark.parametrize("name", sorted(SEED_SWEEPS))
+def test_committed_seed_sweep_files_add_seeds_1_and_2(name):
+    cells, settings = read_sweep_file(ROOT / "leaderboards" / "sweeps" / name)
+    assert sorted((c.model, c.sets, c.seed) for c in cells) == sorted(SEED_SWEEPS[name])
     assert {(c.dataset, c.protocol, c.profile) for c in cells} == {("sim-us101", "deo2018", "converge")}
     assert settings["out"] == "leaderboards/runs"
+
+
+def test_committed_baseline_seed_sweep_starts_its_two_longest_cells_first():
+    cells, _ = read_sweep_file(ROOT / "leaderboards" / "sweeps" / "converge-baselines-seeds.toml")
+    assert [c.model for c in cells[:2]] == ["cslstm-m", "cslstm-m"]
 
 
 def test_local_two_workers_equal_serial_runs_and_rerun_skips(serial, tmp_path, capsys):
@@ -266,9 +279,24 @@ def test_a_stored_result_that_no_longer_counts_is_said_to_be_replaced(serial, tm
     assert json.loads(other_data.read_text())["data_fingerprint"] == fingerprint
 
 
-def test_committed_threshold_seed_sweep_adds_seeds_1_and_2_of_both_thresholds():
-    cells, settings = read_sweep_file(ROOT / "leaderboards" / "sweeps" / "converge-threshold-seeds.toml")
-    got = sorted((c.model, c.sets, c.seed) for c in cells)
-    assert got == sorted(("bat", (("bat.radius_ft", r),), s) for r in ("0", "50") for s in (1, 2))
-    assert {(c.dataset, c.protocol, c.profile) for c in cells} == {("sim-us101", "deo2018", "converge")}
-    assert settings["out"] == "leaderboards/runs"
+@pytest.mark.parametrize("model, setting, says", [
+    ("cv", "cv.nosuch=1", "model 'cv': unknown option 'nosuch'"),       # a model without a trainer
+    ("cv", "minutes=abc", "sim-us101: --set minutes=abc: expected a number"),
+    ("idm", "idm.desired_gap=banana", "option desired_gap=banana: expected one of fitted, current"),
+    ("cv", "num_lat=0", "num_lat"),
+])
+def test_sweep_refuses_what_bench_run_refuses_before_any_work(model, setting, says, tmp_path, capsys,
+                                                               monkeypatch):
+    """A bad setting fails a sweep (dry run or not) with the line `bench run` gives, exit 2, before
+    the world is simulated or an index is built."""
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("BENCH_CACHE", str(cache))
+    common = ["--models", model, "--set", setting, "--out", str(tmp_path / "out"), "--no-progress"]
+    assert main(["run"] + common) == 2
+    refused = capsys.readouterr().err.strip().removeprefix("bench: error: ")
+    assert says in refused
+    for extra in (["--dry-run"], []):
+        assert main(["sweep"] + common + extra) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and err.endswith(refused), (extra, err)
+    assert not any(cache.rglob("*.npy")) and not (cache / "sim-us101").exists()
