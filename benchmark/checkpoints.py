@@ -10,6 +10,7 @@ resuming to be valid (model, hyper-parameters, options, seed, data sizes, protoc
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass
@@ -30,20 +31,28 @@ def cpu_copy(state_dict: dict) -> dict:
 
 @dataclass(frozen=True)
 class TrainingCheckpoint:
-    """Where one fit's checkpoint lives (None: no workdir, nothing is written) and its fingerprint."""
+    """Where one fit's checkpoint lives (None: no workdir, nothing is written) and its fingerprint;
+    `earlier` are the fingerprints the same configuration had under earlier code, still accepted."""
 
     path: Path | None
     fingerprint: str
+    earlier: tuple = ()
 
     @classmethod
     def for_fit(cls, model, hp: dict, n_train: int, n_val: int) -> TrainingCheckpoint:
+        """The protocol enters as `Protocol.to_dict()`, the form result keys use: a protocol field
+        added later with a default (`LATER_FIELDS`) leaves it unchanged. Earlier code wrote the
+        protocol's repr, which every added field changed; those fingerprints are accepted too."""
         context = model.context
         path = None if context.workdir is None else Path(context.workdir) / f"{model.name}{CHECKPOINT_SUFFIX}"
         config = {"model": model.name, "hp": hp, "options": context.options,
                   "seed": context.seed, "fraction": context.train_fraction,
-                  "n_train": n_train, "n_val": n_val, "protocol": repr(context.protocol)}
-        digest = hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
-        return cls(path, digest)
+                  "n_train": n_train, "n_val": n_val}
+        earlier = tuple(_digest({**config, "protocol": text}) for text in earlier_protocol_texts(context.protocol))
+        return cls(path, _digest({**config, "protocol": context.protocol.to_dict()}), earlier)
+
+    def accepts(self, fingerprint) -> bool:
+        return fingerprint == self.fingerprint or fingerprint in self.earlier
 
     def write(self, network, optimizer, scheduler, run, history: list, epochs_done: int,
               converge_state: dict | None = None, epoch_progress: dict | None = None) -> None:
@@ -71,7 +80,7 @@ class TrainingCheckpoint:
         if self.path is None or not self.path.exists():
             return None
         blob = torch.load(self.path, map_location="cpu", weights_only=True)
-        if blob.get("fingerprint") != self.fingerprint:
+        if not self.accepts(blob.get("fingerprint")):
             raise BenchError(f"{self.path}: this checkpoint belongs to a different run configuration "
                              f"(model, hyper-parameters, data, seed); delete it, use another workdir, "
                              "or rerun with --force")
@@ -86,6 +95,21 @@ class TrainingCheckpoint:
             torch.cuda.set_rng_state_all(blob["cuda_rng"])
         return blob
 
+
+
+def _digest(config: dict) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def earlier_protocol_texts(protocol) -> list[str]:
+    """How checkpoint fingerprints of earlier code spelled `protocol`: its repr, and its repr
+    without the later fields that are at their defaults (as it read before they were added)."""
+    from benchmark.protocol import LATER_FIELDS
+
+    fields = dataclasses.fields(protocol)
+    before = [f for f in fields if not (f.name in LATER_FIELDS and getattr(protocol, f.name) == LATER_FIELDS[f.name])]
+    text = f"{type(protocol).__qualname__}({', '.join(f'{f.name}={getattr(protocol, f.name)!r}' for f in before)})"
+    return list(dict.fromkeys([repr(protocol), text]))
 
 
 def saved_progress(workdir: Path) -> dict | None:

@@ -369,6 +369,37 @@ def test_finished_checkpoint_is_reused_and_a_foreign_one_refused(tmp_path):
         tiny(workdir=tmp_path, lr="0.5").fit(TRAIN, VAL)
 
 
+
+def earlier_fingerprint(model: TorchPredictor, protocol_text: str) -> str:
+    """A checkpoint fingerprint as code before the canonical protocol form wrote it: the protocol's
+    text in place of `Protocol.to_dict()` (spelled out here, not taken from the module)."""
+    import hashlib
+    import json
+
+    config = {"model": model.name, "hp": model.settings(), "options": model.context.options,
+              "seed": model.context.seed, "fraction": model.context.train_fraction,
+              "n_train": len(TRAIN), "n_val": len(VAL), "protocol": protocol_text}
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
+
+
+@pytest.mark.parametrize("spelling", ["repr", "repr before split_folds existed"])
+def test_a_checkpoint_of_earlier_code_resumes_when_only_a_later_protocol_field_was_added(tmp_path, spelling):
+    first = tiny(workdir=tmp_path).fit(TRAIN, VAL)
+    text = repr(PROTOCOL)
+    if spelling != "repr":
+        assert ", split_folds=1, split_fold=0" in text
+        text = text.replace(", split_folds=1, split_fold=0", "")
+    path = tmp_path / "tiny-train-checkpoint.pt"
+    blob = torch.load(path, weights_only=True)
+    assert blob["fingerprint"] != earlier_fingerprint(first, text)
+    blob["fingerprint"] = earlier_fingerprint(first, text)
+    torch.save(blob, path)
+    again = tiny(workdir=tmp_path).fit(TRAIN, VAL)
+    assert again.resumed_from_epoch == 3 and same_params(params(first), params(again))
+    other = TinyModel(FitContext(PROTOCOL.replace(split_folds=5, split_fold=1), workdir=tmp_path, progress=False))
+    with pytest.raises(BenchError, match="different run configuration"):
+        other.fit(TRAIN, VAL)
+
 def test_save_load_round_trip(tmp_path):
     model = tiny().fit(TRAIN, VAL)
     model.save(tmp_path / "tiny.pkl")
