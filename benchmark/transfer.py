@@ -78,7 +78,8 @@ def trained_on(result: dict) -> str:
 
 
 def _model_key(result: dict):
-    return (result["model"], result.get("variant", ""), result["seed"])
+    """A table row: the model and its options; its seeds are averaged."""
+    return result["model"], result.get("variant", "")
 
 
 def ranks(values: list) -> list:
@@ -99,79 +100,94 @@ def kendall_tau(a: list, b: list) -> float | None:
 
 
 def transfer_groups(results: list[dict]) -> dict:
-    """{(train dataset, test dataset, protocol name, profile): {setting: {model key: result}}} for
-    every pair with at least one transfer result; setting 'AA', 'AB' or 'BB'."""
+    """{(train dataset, test dataset, protocol name, profile): {setting: {(model, variant): [results,
+    one per seed]}}} for every pair with at least one transfer result; setting 'AA', 'AB' or 'BB'."""
     pairs = {(r["train_dataset"], r["dataset"], r["protocol"]["name"], r["profile"])
              for r in results if is_transfer(r)}
     out = {}
     for a, b, proto, profile in sorted(pairs):
-        settings = defaultdict(dict)
-        for r in results:
+        settings = defaultdict(lambda: defaultdict(list))
+        for r in sorted(results, key=lambda r: r["seed"]):
             if (r["protocol"]["name"], r["profile"]) != (proto, profile):
                 continue
             setting = {(a, a): "AA", (a, b): "AB", (b, b): "BB"}.get((trained_on(r), r["dataset"]))
             if setting is not None:
-                settings[setting][_model_key(r)] = r
-        out[(a, b, proto, profile)] = dict(settings)
+                settings[setting][_model_key(r)].append(r)
+        out[(a, b, proto, profile)] = {s: dict(rows) for s, rows in settings.items()}
     return out
 
 
 def _label(key) -> str:
-    model, variant, _ = key
+    model, variant = key
     return f"{model} [{variant}]" if variant else model
 
 
+def seed_mean_rmse(runs: list[dict]) -> list:
+    """Per horizon, the mean over `runs` (one per seed) of their overall RMSE; None where one has none."""
+    per_seed = [r["splits"]["overall"]["rmse_m"] for r in runs]
+    return [None if any(v is None for v in column) else sum(column) / len(column) for column in zip(*per_seed)]
+
+
 def render_transfer(key, settings: dict, fmt: str) -> str:
-    """The RMSE table of one (A, B, protocol, profile) pair in `fmt` (md | tex)."""
+    """The RMSE table of one (A, B, protocol, profile) pair in `fmt` (md | tex): one row per model
+    and setting, the mean over the row's seeds."""
     from tabulate import tabulate
 
-    from benchmark.leaderboard import _fmt, _tex_bold, _tex_escape
+    from benchmark.leaderboard import _fmt, _tex_bold, _tex_escape, seeds_text
 
     a, b, proto, profile = key
     cross = settings.get("AB", {})
     models = sorted(set().union(*(settings[s] for s in settings)))
-    first = next(iter(cross.values()))
+    first = next(iter(cross.values()))[0]
     heads = [f"{h:g} s" for h in first["horizons_s"]]
     n_h = len(heads)
     names = {"AA": f"{a} → {a}", "AB": f"{a} → {b}", "BB": f"{b} → {b}"}
     present = [s for s in ("AA", "AB", "BB") if settings.get(s)]
-    rmse = {s: [settings[s][m]["splits"]["overall"]["rmse_m"] if m in settings[s] else [None] * n_h
-                for m in models] for s in present}
+    rmse = {s: [seed_mean_rmse(settings[s][m]) if m in settings[s] else [None] * n_h for m in models]
+            for s in present}
     rank = {s: [ranks([row[h] for row in rmse[s]]) for h in range(n_h)] for s in present}
     rows = []
     for s in present:
         for i, m in enumerate(models):
-            cells = [names[s], _label(m)]
+            seeds = seeds_text([r["seed"] for r in settings[s][m]]) if m in settings[s] else "–"
+            cells = [names[s], _label(m), seeds]
             for h in range(n_h):
                 v, r = rmse[s][i][h], rank[s][h][i]
                 text = _fmt(v) if r is None else f"{_fmt(v)} ({r})"
                 cells.append(f"**{text}**" if r == 1 else text)
             rows.append(cells)
-        n = next(iter(settings[s].values()))["splits"]["overall"]["n"]
-        rows.append([names[s], "N (test samples)"] + [str(x) for x in n])
+        n = next(iter(settings[s].values()))[0]["splits"]["overall"]["n"]
+        rows.append([names[s], "N (test samples)", ""] + [str(x) for x in n])
     taus = []
     for other in [s for s in ("AA", "BB") if s in present]:
-        cells = [f"Kendall tau, ranks {names['AB']} vs {names[other]}", ""]
+        cells = [f"Kendall tau, ranks {names['AB']} vs {names[other]}", "", ""]
         for h in range(n_h):
             tau = kendall_tau(rank["AB"][h], rank[other][h])
             cells.append("–" if tau is None else f"{tau:+.2f}")
         taus.append(cells)
     tablefmt = {"md": "github", "tex": "latex_booktabs"}[fmt]
-    table = tabulate(rows + taus, headers=["setting", "model"] + heads, tablefmt=tablefmt, disable_numparse=True)
+    table = tabulate(rows + taus, headers=["setting", "model", "seeds"] + heads, tablefmt=tablefmt,
+                     disable_numparse=True)
     p = first["protocol"]
+    every = [r for s in present for runs in settings[s].values() for r in runs]
     fingerprints = "; ".join(
         f"{names[s]}: trained on {fp_train}, scored on {fp_test}" for s in present
         for fp_train, fp_test in sorted({(r.get("train_data_fingerprint", r["data_fingerprint"]),
-                                          r["data_fingerprint"]) for r in settings[s].values()}))
+                                          r["data_fingerprint"]) for runs in settings[s].values() for r in runs}))
+    seeds = sorted({r["seed"] for r in every})
+    seed_text = (f"seed {seeds[0]}" if len(seeds) == 1 else
+                 "a row with several seeds is the mean of their RMSEs (seeds column; a model's seeds may differ "
+                 "between settings)")
     cap = (f"Train on {a}, test on {b}: RMSE (m) per horizon, protocol {proto} (error frame {p['error_frame']}, "
-           f"horizon {p['horizon']}, mode {p['mode']}), profile {profile}, seed {first['seed']}. Setting X → Y: "
+           f"horizon {p['horizon']}, mode {p['mode']}), profile {profile}, {seed_text}. Setting X → Y: "
            f"fitted on the train / val splits of X, scored on the test split of Y (the same test samples for "
            f"{a} → {b} and {b} → {b}); (k) = rank within the setting at that horizon (bold: best); – = not run. "
            f"Kendall tau (tau-b) compares the ranks of the models present in both settings. "
            f"Data fingerprints: {fingerprints}.")
     if profile == "quick":
         cap += (" Profile quick: every neural model gets the same 320-step smoke-test budget and is far from "
-                "converged; this pair has no results of the headline profile (converge) yet.")
+                "converged; a table of the same pair under the headline profile (converge), where there is one, "
+                "is the comparison to read.")
     if fmt == "tex":
         return (f"\\begin{{table}}[t]\n\\centering\n\\caption{{{_tex_escape(cap)}}}\n{_tex_bold(table)}\n"
                 "\\end{table}\n")

@@ -170,3 +170,36 @@ def test_committed_transfer_tables_rerender_byte_for_byte(tmp_path):
         assert committed.exists(), f"{committed.name} is not committed (bench leaderboard --runs "\
                                    "leaderboards/transfer/runs --out leaderboards/transfer)"
         assert committed.read_bytes() == path.read_bytes(), f"{committed.name} differs from a fresh render"
+
+
+def made_result(model, seed, rmse, trained_on, scored_on, variant=""):
+    """The fields of a stored result the transfer table reads, for a hand-made table."""
+    result = {"model": model, "variant": variant, "seed": seed, "dataset": scored_on, "profile": "converge",
+              "protocol": {"name": "deo2018", "error_frame": "cartesian", "horizon": "point", "mode": "predicted"},
+              "horizons_s": [1.0, 5.0], "data_fingerprint": f"fp-{scored_on}",
+              "splits": {"overall": {"rmse_m": rmse, "n": [10, 4]}}}
+    if trained_on != scored_on:
+        result.update(train_dataset=trained_on, train_data_fingerprint=f"fp-{trained_on}")
+    return result
+
+
+def test_transfer_table_averages_each_models_seeds_and_ranks_the_means():
+    from benchmark.transfer import render_transfer, transfer_groups
+
+    results = [made_result("bat", 0, [1.0, 4.0], "a", "a"), made_result("bat", 1, [2.0, 6.0], "a", "a"),
+               made_result("cs", 0, [1.2, 4.5], "a", "a"),
+               made_result("bat", 1, [3.0, 9.0], "a", "b"), made_result("bat", 2, [5.0, 7.0], "a", "b"),
+               made_result("cs", 0, [3.5, 7.5], "a", "b"), made_result("cs", 0, [9.0, 9.0], "a", "b", "x=1")]
+    (key, settings), = transfer_groups(results).items()
+    assert key == ("a", "b", "deo2018", "converge")
+    assert [r["seed"] for r in settings["AB"][("bat", "")]] == [1, 2]
+    rows = {tuple(c.strip() for c in line.split("|")[1:4]): [c.strip() for c in line.split("|")[4:6]]
+            for line in render_transfer(key, settings, "md").splitlines() if line.startswith("| a →")}
+    # bat on a: (1 + 2) / 2 = 1.5 and (4 + 6) / 2 = 5.0, behind cs's single seed (cs [x=1] has no row on a)
+    assert rows[("a → a", "bat", "2 (0–1)")] == ["1.50 (2)", "5.00 (2)"]
+    assert rows[("a → a", "cs", "1 seed")] == ["**1.20 (1)**", "**4.50 (1)**"]
+    assert rows[("a → a", "cs [x=1]", "–")] == ["–", "–"]
+    # bat on b: (3 + 5) / 2 = 4.0 behind cs's 3.5 at 1 s, (9 + 7) / 2 = 8.0 behind its 7.5 at 5 s
+    assert rows[("a → b", "bat", "2 (1–2)")] == ["4.00 (2)", "8.00 (2)"]
+    assert rows[("a → b", "cs", "1 seed")] == ["**3.50 (1)**", "**7.50 (1)**"]
+    assert rows[("a → b", "cs [x=1]", "1 seed")] == ["9.00 (3)", "9.00 (3)"]
