@@ -373,6 +373,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--profile")
     sw.add_argument("--device")
     sw.add_argument("--train-fraction", type=float)
+    sw.add_argument("--train-dataset", help="train every cell on this dataset and score it on --datasets (as "
+                    "bench run --train-dataset)")
+    sw.add_argument("--train-data-dir")
+    sw.add_argument("--train-set", action="append", metavar="KEY=VALUE", help="a dataset option of --train-dataset")
     sw.add_argument("--out", help="results directory (default runs, or the file's `out`)")
     sw.add_argument("--bootstrap", type=int, help="bootstrap resamples for each result's 95%% interval")
     sw.add_argument("--executor", choices=("local", "ray"), help="local process pool (default) or Ray")

@@ -219,15 +219,10 @@ def train_dataset_options(sets: dict, adapter, name: str) -> dict:
     return dict(sets)
 
 
-def prepare_run(cfg: RunConfig) -> Prepared:
-    """Prepared for a plain run, or for a transfer run after checking that the pair is bridgeable
-    (before any data is read or simulated)."""
-    if cfg.train_dataset is None:
-        if cfg.train_data_dir is not None or cfg.train_sets:
-            raise BenchError("--train-data-dir / --train-set need --train-dataset")
-        protocol, adapter, options, model_options, splits, meta = prepare(cfg)
-        return Prepared(protocol, model_options, splits, meta, options, splits, meta, options, False, adapter,
-                        adapter)
+def validate_transfer(cfg: RunConfig):
+    """(protocol, test adapter, test dataset options, per-model options, training adapter, training
+    dataset options) of a transfer run once every setting is checked and the pair is bridgeable;
+    BenchError (one line) otherwise. Nothing is read or simulated."""
     from benchmark.transfer import check_bridgeable
 
     protocol, test_adapter, options, model_options = validate(cfg)
@@ -237,6 +232,19 @@ def prepare_run(cfg: RunConfig) -> Prepared:
     check_bridgeable(protocol, (cfg.train_dataset, train_adapter, cfg.train_data_dir, train_options),
                      (cfg.dataset, test_adapter, cfg.data_dir, options))
     train_adapter.check_protocol(protocol)
+    return protocol, test_adapter, options, model_options, train_adapter, train_options
+
+
+def prepare_run(cfg: RunConfig) -> Prepared:
+    """Prepared for a plain run, or for a transfer run after checking that the pair is bridgeable
+    (before any data is read or simulated)."""
+    if cfg.train_dataset is None:
+        if cfg.train_data_dir is not None or cfg.train_sets:
+            raise BenchError("--train-data-dir / --train-set need --train-dataset")
+        protocol, adapter, options, model_options, splits, meta = prepare(cfg)
+        return Prepared(protocol, model_options, splits, meta, options, splits, meta, options, False, adapter,
+                        adapter)
+    protocol, test_adapter, options, model_options, train_adapter, train_options = validate_transfer(cfg)
     train_splits, train_meta = load_splits(cfg.train_dataset, train_adapter, cfg.train_data_dir, train_options,
                                            protocol, cfg)
     check_train_fraction(cfg, train_splits["train"])
@@ -258,7 +266,7 @@ def run(cfg: RunConfig) -> list[dict]:
     results = []
     for name in cfg.models:
         key, path = planned(cfg, name, protocol, prep.adapter, prep.meta["fingerprint"], prep.model_options[name],
-                            prep)
+                            training_side(prep))
         old = finished(path, key)
         if old is not None and not cfg.force:
             print(f"{name}: reusing {path} (same configuration and code; --force to redo)")
@@ -269,23 +277,28 @@ def run(cfg: RunConfig) -> list[dict]:
 
 
 def planned(cfg: RunConfig, name: str, protocol, adapter, fingerprint: str, options: dict,
-            prep: Prepared | None = None) -> tuple[str, Path]:
+            train: tuple | None = None) -> tuple[str, Path]:
     """(configuration key, result path) of model `name` in `cfg`: what `run` writes and checks. For a
-    transfer run (`prep.transfer`), both datasets, both fingerprints and both adapters' code are in the
-    key, and the training dataset in the file name."""
+    transfer run, `train` = (training data fingerprint, training adapter): both datasets, both
+    fingerprints and both adapters' code are in the key, and the training dataset in the file name."""
     code = code_identity(registry.model(name), adapter)
     draft = {"model": name, "dataset": cfg.dataset, "protocol": protocol.to_dict(), "profile": cfg.profile,
              "seed": cfg.seed, "variant": variant_label(options, cfg.train_fraction)}
-    if prep is None or not prep.transfer:
+    if train is None:
         key = config_key(name, cfg.dataset, protocol.to_dict(), cfg.profile, cfg.seed, fingerprint, options,
                          cfg.train_fraction, code)
         return key, result_path(cfg.out, draft)
-    train_fp = prep.train_meta["fingerprint"]
-    code = code | {"train_adapter": str(getattr(prep.train_adapter, "version", "1"))}
+    train_fp, train_adapter = train
+    code = code | {"train_adapter": str(getattr(train_adapter, "version", "1"))}
     key = config_key(name, [cfg.train_dataset, cfg.dataset], protocol.to_dict(), cfg.profile, cfg.seed,
                      [train_fp, fingerprint], options, cfg.train_fraction, code)
     draft |= {"train_dataset": cfg.train_dataset, "train_data_fingerprint": train_fp}
     return key, result_path(cfg.out, draft)
+
+
+def training_side(prep: Prepared) -> tuple | None:
+    """`planned`'s `train` argument for `prep`: None unless it is a transfer run."""
+    return (prep.train_meta["fingerprint"], prep.train_adapter) if prep.transfer else None
 
 
 def finished(path: Path, key: str) -> dict | None:

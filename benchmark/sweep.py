@@ -16,6 +16,7 @@ cluster).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import heapq
 import io
 import itertools
@@ -26,7 +27,6 @@ import sys
 import tempfile
 import time
 import traceback
-from dataclasses import dataclass
 from pathlib import Path
 from statistics import median_high as median
 
@@ -36,7 +36,7 @@ from benchmark.interrupt import Interrupted, graceful_stop, ignore_signals, stop
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 GRID_KEYS = {"models", "datasets", "dataset", "seeds", "set", "set_grid", "data_dir", "protocol", "profile",
-             "device", "train_fraction"}
+             "device", "train_fraction", "train_dataset", "train_data_dir", "train_set"}
 FILE_KEYS = GRID_KEYS | {"grid", "out", "bootstrap", "executor", "workers", "address", "cache_dir",
                          "cpus_per_cell", "description"}
 
@@ -47,7 +47,7 @@ class SweepFailed(BenchError):
     exit_code = 1
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Cell:
     model: str
     dataset: str
@@ -58,10 +58,14 @@ class Cell:
     profile: str = "quick"
     device: str = "cpu"
     train_fraction: float = 1.0
+    train_dataset: str | None = None  # trained on this dataset's train / val splits, scored on `dataset`'s test
+    train_data_dir: str | None = None
+    train_sets: tuple = ()            # sorted (key, value) pairs, as `--train-set`
 
     def label(self) -> str:
         extra = "".join(f", {k}={v}" for k, v in self.sets)
-        return f"{self.model} on {self.dataset}, seed {self.seed}{extra}"
+        trained = "" if self.train_dataset is None else f" trained on {self.train_dataset}"
+        return f"{self.model}{trained} on {self.dataset}, seed {self.seed}{extra}"
 
     def run_config(self, out, n_boot: int, progress: bool = True):
         from benchmark.runner import RunConfig
@@ -69,10 +73,11 @@ class Cell:
         return RunConfig(models=[self.model], dataset=self.dataset, data_dir=self.data_dir,
                          protocol=self.protocol, sets=dict(self.sets), seed=self.seed, profile=self.profile,
                          device=self.device, out=Path(out), progress=progress,
-                         train_fraction=self.train_fraction, n_boot=n_boot)
+                         train_fraction=self.train_fraction, n_boot=n_boot, train_dataset=self.train_dataset,
+                         train_data_dir=self.train_data_dir, train_sets=dict(self.train_sets))
 
 
-@dataclass
+@dataclasses.dataclass
 class Plan:
     cell: Cell
     key: str | None                   # None: not computable without preparing the data (dry run)
@@ -86,7 +91,7 @@ class Plan:
     replaces: str = ""                # why the result file already at `path` does not count, if one is there
 
 
-@dataclass
+@dataclasses.dataclass
 class Sweep:
     cells: list
     out: Path = Path("runs")
@@ -186,13 +191,20 @@ def expand(spec: dict) -> list[Cell]:
         prefix = key.split(".", 1)[0] if "." in key else None
         if prefix is not None and not any(_applies(key, m) for m in models):
             raise BenchError(f"--set {key}: no model of this grid is named '{prefix}' ({', '.join(models)})")
+    train_dataset, train_data_dir = spec.get("train_dataset"), spec.get("train_data_dir")
+    train_sets = tuple(sorted((str(k), str(v)) for k, v in (spec.get("train_set") or {}).items()))
+    if train_dataset is None and (train_data_dir is not None or train_sets):
+        raise BenchError("train_data_dir / train_set need train_dataset")
     cells = []
     for dataset, combo, model, seed in itertools.product(datasets, combos, models, seeds):
         sets = tuple(sorted((k, v) for k, v in {**fixed, **combo}.items() if _applies(k, model)))
         cells.append(Cell(model=model, dataset=dataset, seed=seed, sets=sets,
                           data_dir=None if data_dir is None else str(data_dir),
                           protocol=str(spec.get("protocol", "deo2018")), profile=str(spec.get("profile", "quick")),
-                          device=str(spec.get("device", "cpu")), train_fraction=fraction))
+                          device=str(spec.get("device", "cpu")), train_fraction=fraction,
+                          train_dataset=None if train_dataset is None else str(train_dataset),
+                          train_data_dir=None if train_data_dir is None else str(train_data_dir),
+                          train_sets=train_sets))
     return list(dict.fromkeys(cells))
 
 
@@ -231,20 +243,39 @@ def read_sweep_file(path) -> tuple[list[Cell], dict]:
 
 # -- planning ---------------------------------------------------------------------------------
 
-def _resolved(cell: Cell, out, n_boot: int):
-    """(adapter, protocol, data options, model options, trainer settings ({} for a model without
-    a trainer)) of `cell`; BenchError for a bad setting. The settings are checked by the runner's
-    own `validate`, as `bench run` checks them, so a sweep refuses exactly what a run refuses."""
+@dataclasses.dataclass(frozen=True)
+class Resolved:
+    """A cell's checked settings: the test side (adapter, protocol, dataset options), the model's
+    options and trainer settings ({} without a trainer), and for a transfer cell the training side."""
+
+    adapter: object
+    protocol: object
+    data_options: dict
+    options: dict
+    settings: dict
+    train_adapter: object = None
+    train_options: dict | None = None
+
+
+def _resolved(cell: Cell, out, n_boot: int) -> Resolved:
+    """`cell`'s settings, checked by the runner's own `validate` (`validate_transfer` for a transfer
+    cell), as `bench run` checks them, so a sweep refuses exactly what a run refuses."""
     from benchmark import registry
-    from benchmark.runner import validate
+    from benchmark.runner import validate, validate_transfer
 
     model_cls = registry.model(cell.model)
     training = sys.modules.get("benchmark.training")      # loaded with any neural model; torch costs 3 CPU s
     if training is not None and cell.profile not in training.PROFILES:
         raise BenchError(f"unknown profile '{cell.profile}'; valid profiles: {', '.join(training.PROFILES)}")
-    protocol, adapter, data_options, model_options = validate(cell.run_config(out, n_boot, progress=False))
-    settings = check_model_settings(model_cls, protocol, cell, model_options[cell.model])
-    return adapter, protocol, data_options, model_options[cell.model], settings
+    cfg = cell.run_config(out, n_boot, progress=False)
+    train_adapter = train_options = None
+    if cell.train_dataset is None:
+        protocol, adapter, data_options, model_options = validate(cfg)
+    else:
+        protocol, adapter, data_options, model_options, train_adapter, train_options = validate_transfer(cfg)
+    options = model_options[cell.model]
+    return Resolved(adapter, protocol, data_options, options, check_model_settings(model_cls, protocol, cell, options),
+                    train_adapter, train_options)
 
 
 def check_model_settings(model_cls, protocol, cell: Cell, options: dict) -> dict:
@@ -271,29 +302,44 @@ def plan(sweep: Sweep, dry_run: bool = False) -> list[Plan]:
     from benchmark.runner import checkpoint_dir, finished, lock_path, planned
 
     fingerprints, plans = {}, []
+
+    def fingerprint_of(name, data_dir, adapter, options):
+        key = (name, data_dir, tuple(sorted(options.items())))
+        if key not in fingerprints:
+            ready = adapter.needs_data_dir or not dry_run or adapter.data_ready(data_dir, options)
+            fingerprints[key] = adapter.fingerprint(data_dir, options) if ready else None
+        return fingerprints[key]
+
     for cell in sweep.cells:
         try:
-            adapter, protocol, data_options, options, settings = _resolved(cell, sweep.out, sweep.n_boot)
+            r = _resolved(cell, sweep.out, sweep.n_boot)
         except BenchError as exc:
             raise BenchError(f"cell {cell.label()}: {exc}") from None
         cfg = cell.run_config(sweep.out, sweep.n_boot)
-        fp_key = (cell.dataset, cell.data_dir, tuple(sorted(data_options.items())))
-        if fp_key not in fingerprints:
-            ready = adapter.needs_data_dir or not dry_run or adapter.data_ready(cell.data_dir, data_options)
-            fingerprints[fp_key] = adapter.fingerprint(cell.data_dir, data_options) if ready else None
-        fingerprint = fingerprints[fp_key]
+        fingerprint = fingerprint_of(cell.dataset, cell.data_dir, r.adapter, r.data_options)
+        train, train_key = None, None
+        if cell.train_dataset is not None:
+            train_fp = fingerprint_of(cell.train_dataset, cell.train_data_dir, r.train_adapter, r.train_options)
+            if fingerprint is not None and train_fp is not None and (cell.train_dataset, train_fp) != (cell.dataset,
+                                                                                                  fingerprint):
+                train = (train_fp, r.train_adapter)
+                plain = dataclasses.replace(cfg, dataset=cell.train_dataset, train_dataset=None)
+                train_key, _ = planned(plain, cell.model, r.protocol, r.train_adapter, train_fp, r.options)
+            fingerprint = None if train_fp is None else fingerprint
         if fingerprint is None:
-            key, path = planned(cfg, cell.model, protocol, adapter, "", options)
+            unknown = (None, r.train_adapter) if cell.train_dataset is not None else None
+            key, path = planned(cfg, cell.model, r.protocol, r.adapter, "", r.options, unknown)
             plans.append(Plan(cell, None, path, None if path.exists() else False))
             continue
-        key, path = planned(cfg, cell.model, protocol, adapter, fingerprint, options)
+        key, path = planned(cfg, cell.model, r.protocol, r.adapter, fingerprint, r.options, train)
+        train_key = train_key or key                # a plain cell's training key is its result key
         p = Plan(cell, key, path, finished(path, key) is not None)
         if not p.done and path.exists():
             p.replaces = why_stale(path, fingerprint)
         if not p.done:
-            p.resume = saved_progress(checkpoint_dir(cell.model, key))
-            p.running = lock_holder(lock_path(cell.model, key))
-            p.step_cap = settings.get("max_steps") if cell.profile == "converge" else None
+            p.resume = saved_progress(checkpoint_dir(cell.model, train_key))
+            p.running = lock_holder(lock_path(cell.model, train_key))
+            p.step_cap = r.settings.get("max_steps") if cell.profile == "converge" else None
         plans.append(p)
     paths = [p.path for p in plans]
     if len(set(paths)) != len(paths):
@@ -340,14 +386,24 @@ def add_estimates(plans: list[Plan], previous: list[dict]):
     scoring time. Without either, `estimate_from` names what another profile took (not counted as
     an estimate: profiles differ by orders of magnitude)."""
     for p in plans:
-        same = [r for r in previous if r.get("model") == p.cell.model and r.get("dataset") == p.cell.dataset]
+        trained = p.cell.train_dataset or p.cell.dataset
+        same = [r for r in previous if r.get("model") == p.cell.model and r.get("dataset") == p.cell.dataset
+                and (r.get("train_dataset") or r.get("dataset")) == trained]
         matching = [r for r in same if r.get("profile") == p.cell.profile]
         exact = [result_seconds(r, p.step_cap) for r in matching]
+        on_training_data = [result_seconds(r, p.step_cap)[0] for r in previous
+                            if p.cell.train_dataset and r.get("model") == p.cell.model
+                            and r.get("dataset") == trained and not r.get("train_dataset")
+                            and r.get("profile") == p.cell.profile]
         if exact:
             p.estimate_s = median([t + e for t, e in exact])
             p.estimate_from = f"{len(exact)} previous run{'s' if len(exact) > 1 else ''}"
             if p.step_cap and any(result_cap(r) not in (None, p.step_cap) for r in matching):
                 p.estimate_from += f", training scaled to the cap of {p.step_cap:,} steps"
+        elif on_training_data:
+            p.estimate_s = median(on_training_data)
+            p.estimate_from = (f"the training of {len(on_training_data)} previous run"
+                               f"{'s' if len(on_training_data) > 1 else ''} on {trained}, scoring not counted")
         elif same:
             others = sorted({r.get("profile") for r in same})
             took = [f"{o} took {fmt_seconds(median([sum(result_seconds(r)) for r in same if r.get('profile') == o]))}"
@@ -562,21 +618,24 @@ def cores() -> int:
 def prepare_indexes(plans: list[Plan], out, n_boot: int, progress: bool = True):
     """Build (or load) each dataset index that a pending cell needs, once, before any cell runs."""
     from benchmark.cache import SCORING_ONLY
-    from benchmark.runner import prepare
+    from benchmark.runner import prepare_run
 
     seen = set()
     for p in plans:
         if p.done:
             continue
-        adapter, protocol, data_options, _, _ = _resolved(p.cell, out, n_boot)
-        shaping = {k: v for k, v in protocol.to_dict().items() if k not in SCORING_ONLY}
-        ident = (p.cell.dataset, p.cell.data_dir, json.dumps([sorted(data_options.items()), shaping], sort_keys=True))
+        r = _resolved(p.cell, out, n_boot)
+        shaping = {k: v for k, v in r.protocol.to_dict().items() if k not in SCORING_ONLY}
+        ident = (p.cell.dataset, p.cell.data_dir, p.cell.train_dataset, p.cell.train_data_dir,
+                 json.dumps([sorted(r.data_options.items()), sorted((r.train_options or {}).items()), shaping],
+                            sort_keys=True))
         if ident in seen:
             continue
         seen.add(ident)
-        print(f"sweep: preparing the index of {p.cell.dataset} under {protocol.name}", flush=True)
+        names = p.cell.dataset if p.cell.train_dataset is None else f"{p.cell.train_dataset} and {p.cell.dataset}"
+        print(f"sweep: preparing the index of {names} under {r.protocol.name}", flush=True)
         with contextlib.redirect_stdout(io.StringIO()):
-            prepare(p.cell.run_config(out, n_boot, progress=progress))
+            prepare_run(p.cell.run_config(out, n_boot, progress=progress))
 
 
 class Progress:
@@ -810,7 +869,8 @@ def _run_ray_tasks(ray, sweep: Sweep, todo: list[Plan]) -> list[dict]:
 
 def sweep_from_args(args) -> tuple[Sweep, bool]:
     """The Sweep of `bench sweep` arguments (a FILE, or the grid on the command line)."""
-    grid_given = any(getattr(args, k) is not None for k in ("models", "datasets", "seeds", "set_grid"))
+    grid_given = any(getattr(args, k) is not None for k in ("models", "datasets", "seeds", "set_grid", "train_dataset",
+                                                          "train_data_dir", "train_set"))
     settings = {}
     if args.file:
         if grid_given or args.set:
@@ -827,6 +887,10 @@ def sweep_from_args(args) -> tuple[Sweep, bool]:
                 "device": args.device or "cpu", "train_fraction": args.train_fraction or 1.0}
         if args.data_dir:
             spec["data_dir"] = args.data_dir
+        for key, value in (("train_dataset", args.train_dataset), ("train_data_dir", args.train_data_dir),
+                           ("train_set", parse_sets(args.train_set) if args.train_set else None)):
+            if value:
+                spec[key] = value
         cells = expand(spec)
     for name, value in (("out", args.out), ("bootstrap", args.bootstrap), ("executor", args.executor),
                         ("workers", args.workers), ("address", args.address), ("cache_dir", args.cache_dir),

@@ -300,3 +300,61 @@ def test_sweep_refuses_what_bench_run_refuses_before_any_work(model, setting, sa
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and err.endswith(refused), (extra, err)
     assert not any(cache.rglob("*.npy")) and not (cache / "sim-us101").exists()
+
+
+def test_transfer_cells_equal_bench_run_with_a_training_dataset(serial, tmp_path, capsys):
+    """Cells trained on one dataset and scored on another write exactly what `bench run
+    --train-dataset` writes, and a rerun skips them."""
+    pytest.importorskip("commonroad")
+    from tests.commonroad_fixture import write_scene
+
+    cr = tmp_path / "cr"
+    cr.mkdir()
+    write_scene(cr)
+    transfer = ["--train-dataset", "ngsim", "--train-data-dir", str(serial / "ngsim"), "--data-dir", str(cr)]
+    os.environ["BENCH_CACHE"] = str(serial / "cache")
+    try:
+        for seed in (0, 1):
+            assert main(["run", "--models", "cv", "--dataset", "commonroad", "--seed", str(seed), "--out",
+                         str(tmp_path / "serial"), "--bootstrap", "20", "--no-progress", *transfer]) == 0
+        args = ["sweep", "--models", "cv", "--datasets", "commonroad", "--seeds", "0,1", "--out",
+                str(tmp_path / "swept"), "--bootstrap", "20", "--no-progress", *transfer]
+        capsys.readouterr()
+        assert main(args + ["--dry-run"]) == 0
+        dry = capsys.readouterr().out
+        assert "cv trained on ngsim on commonroad, seed 1" in dry and "2 to run" in dry
+        assert "commonroad__cv__trained-on-ngsim__deo2018__quick__seed1.json" in dry
+        assert main(args) == 0
+        assert_same_results(tmp_path / "serial", tmp_path / "swept")
+        capsys.readouterr()
+        assert main(args + ["--dry-run"]) == 0
+        assert "2 done, 0 to run" in capsys.readouterr().out
+    finally:
+        os.environ.pop("BENCH_CACHE")
+
+
+def test_a_transfer_cell_looks_for_the_training_checkpoint_of_the_plain_run(serial, tmp_path, monkeypatch):
+    """The checkpoint a transfer cell would resume is the plain training cell's (one training serves
+    both), so the dry run reports that training's progress."""
+    pytest.importorskip("commonroad")
+    import benchmark.checkpoints
+    from benchmark.sweep import plan
+    from tests.commonroad_fixture import write_scene
+
+    cr = tmp_path / "cr"
+    cr.mkdir()
+    write_scene(cr)
+    monkeypatch.setenv("BENCH_CACHE", str(serial / "cache"))
+    looked_in = []
+    monkeypatch.setattr(benchmark.checkpoints, "saved_progress", lambda d: looked_in.append(Path(d).name))
+    plain = Cell(model="cslstm", dataset="ngsim", data_dir=str(serial / "ngsim"))
+    cross = Cell(model="cslstm", dataset="commonroad", data_dir=str(cr), train_dataset="ngsim",
+                 train_data_dir=str(serial / "ngsim"))
+    plans = plan(Sweep(cells=[plain, cross], out=tmp_path / "out"))
+    assert plans[1].key != plans[0].key
+    assert looked_in == [f"cslstm-{plans[0].key}"] * 2
+
+
+def test_train_settings_of_a_sweep_need_a_training_dataset():
+    with pytest.raises(BenchError, match="need train_dataset"):
+        expand({"models": "cv", "train_set": {"noise": "none"}})
