@@ -358,3 +358,12 @@ def test_a_transfer_cell_looks_for_the_training_checkpoint_of_the_plain_run(seri
 def test_train_settings_of_a_sweep_need_a_training_dataset():
     with pytest.raises(BenchError, match="need train_dataset"):
         expand({"models": "cv", "train_set": {"noise": "none"}})
+
+
+def test_committed_transfer_sweep_scores_converged_networks_on_the_real_scenes():
+    cells, settings = read_sweep_file(ROOT / "leaderboards" / "sweeps" / "converge-transfer.toml")
+    assert {(c.train_dataset, c.dataset, c.protocol, c.profile) for c in cells} == \
+        {("sim-us101", "commonroad", "deo2018", "converge")}
+    got = {(c.model, c.seed) for c in cells if not c.sets}
+    assert {(m, s) for m in ("bat", "cslstm", "cslstm-m", "slstm") for s in (0, 1, 2)} <= got
+    assert settings["out"] == "leaderboards/runs"
