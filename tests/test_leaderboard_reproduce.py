@@ -58,8 +58,10 @@ def data_dir_of(result) -> Path | None:
 def why_not_checked(result) -> str | None:
     if result["model"] not in CHEAP_MODELS:
         return f"{result['model']}: not one of the models cheap to recompute ({', '.join(CHEAP_MODELS)})"
-    if result["dataset"] == "sim-us101":
+    if "sim-us101" in (result["dataset"], result.get("train_dataset")):
         return "sim-us101 must be simulated first (45 minutes of traffic, minutes of work): not rebuilt by this test"
+    if result.get("train_dataset"):
+        return f"trained on {result['train_dataset']} and scored on {result['dataset']}: not rebuilt by this test"
     if "+" in result["protocol"]["name"] or result.get("train_fraction", 1) != 1:
         return "protocol overrides or a training fraction: not rebuilt by this test"
     seconds = result.get("train_seconds", 0) + result.get("eval_seconds", 0)
