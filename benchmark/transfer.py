@@ -122,18 +122,12 @@ def _label(key) -> str:
     return f"{model} [{variant}]" if variant else model
 
 
-def seed_mean_rmse(runs: list[dict]) -> list:
-    """Per horizon, the mean over `runs` (one per seed) of their overall RMSE; None where one has none."""
-    per_seed = [r["splits"]["overall"]["rmse_m"] for r in runs]
-    return [None if any(v is None for v in column) else sum(column) / len(column) for column in zip(*per_seed)]
-
-
 def render_transfer(key, settings: dict, fmt: str) -> str:
     """The RMSE table of one (A, B, protocol, profile) pair in `fmt` (md | tex): one row per model
     and setting, the mean over the row's seeds."""
     from tabulate import tabulate
 
-    from benchmark.leaderboard import _fmt, _tex_bold, _tex_escape, seeds_text
+    from benchmark.leaderboard import _fmt, _mean_over, _tex_bold, _tex_escape, seeds_text
 
     a, b, proto, profile = key
     cross = settings.get("AB", {})
@@ -143,7 +137,7 @@ def render_transfer(key, settings: dict, fmt: str) -> str:
     n_h = len(heads)
     names = {"AA": f"{a} → {a}", "AB": f"{a} → {b}", "BB": f"{b} → {b}"}
     present = [s for s in ("AA", "AB", "BB") if settings.get(s)]
-    rmse = {s: [seed_mean_rmse(settings[s][m]) if m in settings[s] else [None] * n_h for m in models]
+    rmse = {s: [_mean_over(settings[s][m], "overall", "rmse_m") if m in settings[s] else [None] * n_h for m in models]
             for s in present}
     rank = {s: [ranks([row[h] for row in rmse[s]]) for h in range(n_h)] for s in present}
     rows = []
