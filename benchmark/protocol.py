@@ -231,6 +231,7 @@ FIELD_OPTIONS: dict[str, Option] = {
     "min_past_rows": Option(int, low=0), "min_future_frames": Option(int, low=0),
     "split_rule": Option(str, choices=("vehicle-id-fraction", "from-file")),
     "split_folds": _COUNT, "split_fold": Option(int, low=0),
+    "context_vehicles": Option(str, choices=("same-split", "all")),
     "train_stride": _COUNT, "test_stride": _COUNT,
     "neighbour_layout": Option(str, choices=("lane-grid", "nearest-k")),
     "grid_lanes": _COUNT, "grid_cells": _COUNT, "grid_cell_m": _POSITIVE, "grid_range_m": _POSITIVE,

@@ -1,6 +1,7 @@
 """Every setting is validated before any work (issue 13, item 3), full disks and read-only
 folders are one line and leave nothing behind (item 5)."""
 
+import dataclasses
 import os
 import shutil
 import subprocess
@@ -14,7 +15,7 @@ from benchmark.cli import main
 from benchmark.contracts import ArraySampleSet, FitContext
 from benchmark.errors import BenchError
 from benchmark.options import Option, parse_options
-from benchmark.protocol import PRESETS, Protocol, with_overrides
+from benchmark.protocol import FIELD_OPTIONS, PRESETS, Protocol, with_overrides
 from benchmark.testing import synthetic_batch
 
 
@@ -55,6 +56,7 @@ BAD_SETTINGS = [
     (["--set", "lane_collapse=us-101:x"], "lane 'x' of us-101: expected an integer"),
     (["--set", "grid_cell_m=inf"], "--set grid_cell_m=inf: expected a finite number"),
     (["--set", "lat_turn_deg=200"], "--set lat_turn_deg=200: expected a number > 0 and <= 180"),
+    (["--set", "context_vehicles=some"], "--set context_vehicles=some: expected one of same-split, all"),
     (["--models", "immkf", "--set", "immkf.max_evals=-5"],
      "model 'immkf': option max_evals=-5: expected an integer >= 1"),
     (["--models", "immkf", "--set", "immkf.fit_objective=rmse"], "fit_objective=rmse: expected one of"),
@@ -152,6 +154,13 @@ def test_presets_are_valid_and_valid_overrides_pass():
         assert protocol.validate() is protocol
     changed = with_overrides(PRESETS["deo2018"], {"horizon_steps": "4,9", "mode": "oracle", "brake_ratio": "0.7"})
     assert changed.horizon_steps == (4, 9) and changed.mode == "oracle" and changed.brake_ratio == 0.7
+
+
+def test_every_scalar_protocol_field_is_checked_before_loading():
+    # a field without an Option is checked only where the windowing reads it, after the data is loaded
+    scalars = {f.name for f in dataclasses.fields(Protocol) if not isinstance(f.default, tuple)
+               and f.default_factory is dataclasses.MISSING}
+    assert scalars - set(FIELD_OPTIONS) == set()
 
 
 def test_one_option_parser_types_ranges_and_none():
