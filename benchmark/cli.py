@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from benchmark import registry
+from benchmark.contracts import PROFILES
 from benchmark.errors import BenchError, UnknownName
 from benchmark.interrupt import Interrupted
 
@@ -324,7 +325,7 @@ def parent_parsers(protocol_default: str = "deo2018") -> dict[str, argparse.Argu
     protocol.add_argument("--protocol", default=protocol_default)
     training = argparse.ArgumentParser(add_help=False)
     training.add_argument("--seed", type=int, default=0)
-    training.add_argument("--profile", choices=("quick", "paper", "converge"), default="quick")
+    training.add_argument("--profile", choices=PROFILES, default="quick")
     training.add_argument("--device", default="cpu")
     return {"data": data, "protocol": protocol, "training": training}
 

@@ -216,11 +216,15 @@ class SampleSet(ABC):
             yield self.gather(order[start:start + batch_size])
 
 
+# How long a model may fit: the quick default, the paper's settings, or until converged.
+PROFILES = ("quick", "paper", "converge")
+
+
 @dataclass
 class FitContext:
     """What a model may know about the run besides its data.
 
-    protocol: benchmark.protocol.Protocol; profile: 'quick' | 'paper'; device: torch device string;
+    protocol: benchmark.protocol.Protocol; profile: one of PROFILES; device: torch device string;
     workdir: a directory for checkpoints that survives an interrupted run (resume from it);
     options: model options from `--set MODEL.key=value` (already stripped of the prefix).
     """

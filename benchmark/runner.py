@@ -19,7 +19,7 @@ import numpy as np
 
 from benchmark import registry
 from benchmark.cache import cache_root, load_or_build, load_or_build_row_features
-from benchmark.contracts import FitContext, random_fraction
+from benchmark.contracts import PROFILES, FitContext, random_fraction
 from benchmark.errors import BadInput, BenchError
 from benchmark.files import exclusive
 from benchmark.interrupt import raise_if_signalled
@@ -142,6 +142,8 @@ def validate(cfg: RunConfig):
         raise BenchError(f"--train-fraction {fraction}: expected a number in (0, 1]")
     if isinstance(cfg.n_boot, bool) or not isinstance(cfg.n_boot, int) or cfg.n_boot < 0:
         raise BenchError(f"--bootstrap {cfg.n_boot}: expected an integer >= 0")
+    if cfg.profile not in PROFILES:
+        raise BenchError(f"--profile {cfg.profile}: expected one of {', '.join(PROFILES)}")
     adapter = registry.dataset(cfg.dataset)
     if not adapter.available:
         raise BenchError(f"dataset '{cfg.dataset}' is not available: {adapter.unavailable_reason}")

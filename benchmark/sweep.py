@@ -264,9 +264,6 @@ def _resolved(cell: Cell, out, n_boot: int) -> Resolved:
     from benchmark.runner import validate, validate_transfer
 
     model_cls = registry.model(cell.model)
-    training = sys.modules.get("benchmark.training")      # loaded with any neural model; torch costs 3 CPU s
-    if training is not None and cell.profile not in training.PROFILES:
-        raise BenchError(f"unknown profile '{cell.profile}'; valid profiles: {', '.join(training.PROFILES)}")
     cfg = cell.run_config(out, n_boot, progress=False)
     train_adapter = train_options = None
     if cell.train_dataset is None:

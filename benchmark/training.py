@@ -34,14 +34,13 @@ from tqdm.auto import tqdm
 
 from benchmark import converge
 from benchmark.checkpoints import TrainingCheckpoint, cpu_copy
-from benchmark.contracts import Batch, FitContext, Prediction, Predictor, SampleSet, random_fraction
+from benchmark.contracts import PROFILES, Batch, FitContext, Prediction, Predictor, SampleSet, random_fraction
 from benchmark.errors import BenchError
 from benchmark.interrupt import Interrupted, graceful_stop
 from benchmark.options import Option, option_for_default
 from benchmark.prefetch import prefetch
 
 PHASES = ("mse", "nll")
-PROFILES = ("quick", "paper", "converge")
 SCHEDULERS = (None, "cosine-warm-restarts")
 
 # Trainer hyper-parameters, their defaults and types; each can be overridden through

@@ -302,6 +302,21 @@ def test_sweep_refuses_what_bench_run_refuses_before_any_work(model, setting, sa
     assert not any(cache.rglob("*.npy")) and not (cache / "sim-us101").exists()
 
 
+@pytest.mark.parametrize("model", ["cv", "cslstm"])
+def test_sweep_file_with_an_unknown_profile_is_one_line_before_any_work(model, tmp_path, capsys, monkeypatch):
+    """`bench run` refuses an unknown profile in argparse; a sweep file (or the runner's API) gets it
+    from `validate`, for a model with a trainer and for one without."""
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("BENCH_CACHE", str(cache))
+    sweep_file = tmp_path / "sweep.toml"
+    sweep_file.write_text(f'out = "{tmp_path / "out"}"\n[[grid]]\nmodels = ["{model}"]\nprofile = "nosuch"\n')
+    for extra in (["--dry-run"], []):
+        assert main(["sweep", str(sweep_file), "--no-progress"] + extra) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and err.endswith("--profile nosuch: expected one of quick, paper, converge"), err
+    assert not (cache / "sim-us101").exists() and not (tmp_path / "out").exists()
+
+
 def test_transfer_cells_equal_bench_run_with_a_training_dataset(serial, tmp_path, capsys):
     """Cells trained on one dataset and scored on another write exactly what `bench run
     --train-dataset` writes, and a rerun skips them."""
