@@ -70,3 +70,18 @@ def test_readme_headline_interval_cells_are_parsed_as_numbers():
     rows = readme_rows()
     assert len(rows) >= 6
     assert all(pattern.match(v) for values in rows.values() for v in values[:5])
+
+
+def test_readme_summary_quotes_the_leaderboard():
+    """The figures of the README's first section ("What it finds so far") that come from the
+    headline leaderboard are its cells: point estimates at 5 s and the paired BAT - CS-LSTM cells."""
+    text = (ROOT / "README.md").read_text()
+    summary = " ".join(text[text.index("## What it finds so far"):text.index("## Quick start")].split())
+    at_5s = {m: v[4].split()[0] for m, v in leaderboard_rows("RMSE per horizon (overall)").items()}
+    paired = leaderboard_rows("RMSE difference to cslstm per horizon (overall)")["bat"]
+    quoted = [f"{at_5s['bat']} against {at_5s['cslstm']} m RMSE at 5 s",
+              f"{paired[4].removesuffix(' *')} m paired", f"{paired[0].removesuffix(' *')} m at 1 s",
+              f"CS-LSTM(M) ({at_5s['cslstm-m']} m)", f"S-LSTM ({at_5s['slstm']} m)",
+              f"`idm` {at_5s['idm']}, `newell` {at_5s['newell']}, `immkf` {at_5s['immkf']}, `cv` {at_5s['cv']} m"]
+    for fragment in quoted:
+        assert fragment in summary, fragment
