@@ -48,6 +48,7 @@ import numpy as np
 
 from benchmark.analyses import Analysis
 from benchmark.errors import BenchError
+from benchmark.files import write_text_atomic
 
 STYLE_ORDER = ("aggressive", "normal", "cautious")
 KINEMATIC_FEATURES = ("mean speed", "speed variance", "acceleration spread", "mean time headway",
@@ -555,8 +556,8 @@ class BehaviourAnalysis(Analysis):
         stem = out / f"behaviour__{safe_name(args.dataset)}__{safe_name(protocol.name)}__{args.profile}"
         title = f"Do BAT's behaviour features see driver style? — {args.dataset} — {protocol.name} — {args.profile}"
         md = Path(f"{stem}.md")
-        md.write_text(render_markdown(report, title, caption))
+        write_text_atomic(md, render_markdown(report, title, caption))
         js = Path(f"{stem}.json")
-        js.write_text(json.dumps(report, indent=1, sort_keys=True) + "\n")
+        write_text_atomic(js, json.dumps(report, indent=1, sort_keys=True) + "\n")
         print(md.read_text())
         return [md, js] + plot_report(report, stem, f"{args.dataset}, {report['vehicles']} test vehicles")

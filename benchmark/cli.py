@@ -170,6 +170,7 @@ def cmd_leaderboard(args):
 
 def cmd_audit(args):
     from benchmark.audit import audit, render_audit
+    from benchmark.files import write_text_atomic
     from benchmark.leaderboard import group_basename, group_results
     from benchmark.results import load_results
 
@@ -186,7 +187,7 @@ def cmd_audit(args):
         rows = audit(group, runs)
         for fmt in ("md", "tex"):
             path = out / f"audit__{group_basename(key)}.{fmt}"
-            path.write_text(render_audit(rows, group[0]["horizons_s"], fmt, cap))
+            write_text_atomic(path, render_audit(rows, group[0]["horizons_s"], fmt, cap))
             if fmt == "md":
                 print(path.read_text())
             print(path)

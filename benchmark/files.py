@@ -48,6 +48,12 @@ def atomic_write(path, mode: str = "wb") -> Iterator:
             os.unlink(tmp)
 
 
+def write_text_atomic(path, text: str) -> None:
+    """`Path.write_text`, atomically: a reader (or a run stopped half-way) sees the old text or `text`."""
+    with atomic_write(path, "w") as fh:
+        fh.write(text)
+
+
 def temporary_sibling_dir(path) -> Path:
     """A new empty directory next to `path` (the parent is created if needed), for `replace_dir`."""
     path = Path(path)

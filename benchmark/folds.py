@@ -18,6 +18,7 @@ import numpy as np
 
 from benchmark.analyses import Analysis
 from benchmark.errors import BenchError
+from benchmark.files import write_text_atomic
 from benchmark.scoring import horizon_sums_summary
 
 FOLD_FIELDS = ("split_folds", "split_fold")
@@ -168,5 +169,5 @@ class FoldsAnalysis(Analysis):
             return []
         path = Path(args.out) / "folds.md"
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text)
+        write_text_atomic(path, text)
         return [path]

@@ -13,6 +13,7 @@ from pathlib import Path
 from tabulate import tabulate
 
 from benchmark.errors import BenchError, one_line
+from benchmark.files import write_text_atomic
 from benchmark.protocol import SUBSETS
 
 
@@ -288,7 +289,7 @@ def write_leaderboards(results: list[dict], out_dir: Path, reference: str | list
             text = render_group(group, fmt, reference=ref, n_boot=n_boot)
             if fmt == "md":
                 text = f"# {key[0]} — {key[1]} — profile {key[2]}\n\n" + text
-            path.write_text(text)
+            write_text_atomic(path, text)
             written.append(path)
     from benchmark.transfer import write_transfer_tables
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from benchmark.audit import best_vs_rest, render_comparisons
 from benchmark.errors import UnknownName
+from benchmark.files import write_text_atomic
 from benchmark.leaderboard import group_basename, group_results, write_leaderboards
 from benchmark.runner import RunConfig, run, validate
 
@@ -71,5 +72,5 @@ def reproduce(name: str, base: RunConfig, tables_dir: Path, n_boot: int = 1000) 
                     comparisons, horizons, fmt, cap)
             if chosen.extra is not None:
                 extra += "\n" + chosen.extra(key, fmt)
-            path.write_text(path.read_text() + extra)
+            write_text_atomic(path, path.read_text() + extra)
     return written

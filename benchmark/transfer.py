@@ -30,6 +30,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from benchmark.errors import BenchError
+from benchmark.files import write_text_atomic
 
 LANE_RULES = (("neighbour_layout", "lane-grid", "a lane grid of neighbours"),
               ("lat_rule", "lane-window", "lateral labels from lane changes"),
@@ -202,6 +203,6 @@ def write_transfer_tables(results: list[dict], out_dir: Path) -> list[Path]:
         for fmt in ("md", "tex"):
             path = Path(out_dir) / f"{transfer_basename(key)}.{fmt}"
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(render_transfer(key, settings, fmt))
+            write_text_atomic(path, render_transfer(key, settings, fmt))
             written.append(path)
     return written

@@ -52,6 +52,7 @@ import pandas as pd
 
 from benchmark.data.base import TrackData
 from benchmark.errors import BenchError
+from benchmark.files import write_text_atomic
 from benchmark.protocol import SUBSETS, Protocol
 
 
@@ -659,7 +660,7 @@ def compare_datasets(a: Side, b: Side, protocol: Protocol, out_dir, progress: bo
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = out_dir / f"compare__{safe_name(profiles[0].name)}__{safe_name(profiles[1].name)}"
     written = [stem.with_name(stem.name + ".json"), stem.with_name(stem.name + ".txt")]
-    written[0].write_text(json.dumps(report, indent=1, sort_keys=True) + "\n")
-    written[1].write_text(text + "\n")
+    write_text_atomic(written[0], json.dumps(report, indent=1, sort_keys=True) + "\n")
+    write_text_atomic(written[1], text + "\n")
     written += plot_profiles(*profiles, report, stem)
     return report, text, written
