@@ -48,7 +48,7 @@ import numpy as np
 
 from benchmark.analyses import Analysis
 from benchmark.errors import BenchError
-from benchmark.files import write_text_atomic
+from benchmark.files import atomic_write, write_text_atomic
 
 STYLE_ORDER = ("aggressive", "normal", "cautious")
 KINEMATIC_FEATURES = ("mean speed", "speed variance", "acceleration spread", "mean time headway",
@@ -446,7 +446,8 @@ def plot_report(report: dict, stem: Path, title: str) -> list[Path]:
     written = []
     for ext in ("png", "pdf"):
         path = Path(f"{stem}.{ext}")
-        fig.savefig(path, dpi=110, metadata={"CreationDate": None} if ext == "pdf" else None)
+        with atomic_write(path) as fh:
+            fig.savefig(fh, format=ext, dpi=110, metadata={"CreationDate": None} if ext == "pdf" else None)
         written.append(path)
     plt.close(fig)
     return written

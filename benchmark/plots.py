@@ -29,6 +29,7 @@ from matplotlib.colors import LogNorm, Normalize  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
 from benchmark.errors import BenchError  # noqa: E402
+from benchmark.files import atomic_write  # noqa: E402
 from benchmark.leaderboard import group_results, label  # noqa: E402
 from benchmark.protocol import SUBSETS  # noqa: E402
 
@@ -62,7 +63,8 @@ def _save(fig, out: Path, caption: str) -> list[Path]:
     paths = _figure_paths(out)
     paths[0].parent.mkdir(parents=True, exist_ok=True)
     for path in paths:
-        fig.savefig(path, dpi=150)
+        with atomic_write(path) as fh:
+            fig.savefig(fh, format=path.suffix[1:], dpi=150)
     plt.close(fig)
     return list(paths)
 

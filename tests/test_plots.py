@@ -245,3 +245,23 @@ def test_plot_rmse_legend_sits_beside_the_axes_not_on_the_lines(tmp_path, monkey
     axes, legend, figure = saved["axes"], saved["legend"], saved["figure"]
     assert legend.x0 >= axes.x1                       # right of the plotting area
     assert legend.x1 <= figure.x1 and legend.y0 >= figure.y0   # and still on the figure
+
+
+def test_a_figure_stopped_mid_write_keeps_the_old_file(tmp_path, monkeypatch):
+    from benchmark import files
+
+    first = plots.plot_rmse([make_result()], tmp_path / "rmse")
+    old = {p: p.read_bytes() for p in first}
+    real = files.os.replace
+
+    def replace(src, dst):
+        if str(dst).endswith(".pdf"):
+            raise KeyboardInterrupt("stopped mid-write")
+        real(src, dst)
+
+    monkeypatch.setattr(files.os, "replace", replace)
+    with pytest.raises(KeyboardInterrupt):
+        plots.plot_rmse([make_result(rmse=(0.5, 1.2, 2.0, 3.0, 8.0))], tmp_path / "rmse")
+    png, pdf = first
+    assert png.read_bytes() != old[png] and pdf.read_bytes() == old[pdf]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in first)
