@@ -85,3 +85,32 @@ def test_readme_summary_quotes_the_leaderboard():
               f"`idm` {at_5s['idm']}, `newell` {at_5s['newell']}, `immkf` {at_5s['immkf']}, `cv` {at_5s['cv']} m"]
     for fragment in quoted:
         assert fragment in summary, fragment
+
+
+def test_readme_summary_real_scene_figures_are_the_transfer_leaderboards():
+    """The summary's real-scene figures: the number of networks scored, the range of the BAT
+    configurations and `cv` at 5 s, and the best physics row's paired cell, from the committed
+    converge leaderboard of the CommonRoad scenes."""
+    text = (ROOT / "README.md").read_text()
+    summary = " ".join(text[text.index("## What it finds so far"):text.index("## Quick start")].split())
+    board = LEADERBOARD.with_name("commonroad__deo2018__converge.md").read_text()
+    table = board[board.index("### RMSE per horizon (overall)"):].split("\n\n")[2]
+    networks, bat_5s, cv_5s, idm_5s = 0, [], None, None
+    for line in table.splitlines()[2:]:
+        name, seeds, *values = cells(line)
+        if name.startswith("N ("):
+            continue
+        if name.startswith(("bat", "cslstm", "slstm")):
+            networks += 1 if seeds == "1 seed" else int(seeds.split()[0])
+        if name.startswith("bat"):
+            bat_5s.append(values[4].split()[0])
+        if name.startswith("cv "):
+            cv_5s = values[4].split()[0]
+        if name.startswith("idm [desired_gap=current"):
+            idm_5s = values[4].split()[0]
+    numbers = {1: "one", 12: "twelve", 14: "fourteen", 16: "sixteen", 18: "eighteen", 20: "twenty"}
+    paired = board[board.index("### RMSE difference to cv [trained on sim-us101] per horizon (overall)"):]
+    idm = next(cells(line) for line in paired.splitlines() if line.startswith("| idm [desired_gap=current"))
+    assert f"the {numbers.get(networks, networks)} scored so far" in summary
+    assert f"{min(bat_5s, key=float)}-{max(bat_5s, key=float)} m against {cv_5s} m at 5 s" in summary
+    assert f"`idm` with the current gap {idm_5s} m, {idm[6].removesuffix(' *')} m" in summary
