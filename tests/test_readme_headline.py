@@ -98,7 +98,7 @@ def test_readme_summary_real_scene_figures_are_the_transfer_leaderboards():
     networks, bat_5s, cv_5s, idm_5s = 0, [], None, None
     for line in table.splitlines()[2:]:
         name, seeds, *values = cells(line)
-        if name.startswith("N ("):
+        if "trained on sim-us101" not in name:
             continue
         if name.startswith(("bat", "cslstm", "slstm")):
             networks += 1 if seeds == "1 seed" else int(seeds.split()[0])
