@@ -45,6 +45,7 @@ from benchmark.data.ngsim import LANES
 from benchmark.data.schema import FLOAT_RANGES, INT_LIMIT, MAX_LANES
 from benchmark.data.textfile import check_readable
 from benchmark.errors import BadInput, BenchError, require
+from benchmark.files import atomic_write
 from benchmark.protocol import Protocol
 from benchmark.units import FT
 from benchmark.windowing import (
@@ -571,7 +572,8 @@ def export_cslstm_mat(data: TrackData, protocol: Protocol, out_dir: Path) -> lis
     for code, name in enumerate(SPLIT_FILES):
         mine = tr.split[rows] == code
         path = out_dir / name
-        scipy.io.savemat(path, {"traj": table[mine].astype(np.float32), "tracks": tracks_cells(tr, code)},
-                         do_compression=True)
+        with atomic_write(path) as fh:
+            scipy.io.savemat(fh, {"traj": table[mine].astype(np.float32), "tracks": tracks_cells(tr, code)},
+                             do_compression=True)
         paths.append(path)
     return paths
