@@ -248,18 +248,11 @@ def test_plot_rmse_legend_sits_beside_the_axes_not_on_the_lines(tmp_path, monkey
 
 
 def test_a_figure_stopped_mid_write_keeps_the_old_file(tmp_path, monkeypatch):
-    from benchmark import files
+    from tests.test_atomic_outputs import replace_failing_at
 
     first = plots.plot_rmse([make_result()], tmp_path / "rmse")
     old = {p: p.read_bytes() for p in first}
-    real = files.os.replace
-
-    def replace(src, dst):
-        if str(dst).endswith(".pdf"):
-            raise KeyboardInterrupt("stopped mid-write")
-        real(src, dst)
-
-    monkeypatch.setattr(files.os, "replace", replace)
+    replace_failing_at(monkeypatch, 2, KeyboardInterrupt)       # the PNG goes through, the PDF does not
     with pytest.raises(KeyboardInterrupt):
         plots.plot_rmse([make_result(rmse=(0.5, 1.2, 2.0, 3.0, 8.0))], tmp_path / "rmse")
     png, pdf = first

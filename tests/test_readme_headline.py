@@ -72,11 +72,16 @@ def test_readme_headline_interval_cells_are_parsed_as_numbers():
     assert all(pattern.match(v) for values in rows.values() for v in values[:5])
 
 
+def readme_summary() -> str:
+    """The README's first section ("What it finds so far"), whitespace collapsed."""
+    text = (ROOT / "README.md").read_text()
+    return " ".join(text[text.index("## What it finds so far"):text.index("## Quick start")].split())
+
+
 def test_readme_summary_quotes_the_leaderboard():
     """The figures of the README's first section ("What it finds so far") that come from the
     headline leaderboard are its cells: point estimates at 5 s and the paired BAT - CS-LSTM cells."""
-    text = (ROOT / "README.md").read_text()
-    summary = " ".join(text[text.index("## What it finds so far"):text.index("## Quick start")].split())
+    summary = readme_summary()
     at_5s = {m: v[4].split()[0] for m, v in leaderboard_rows("RMSE per horizon (overall)").items()}
     paired = leaderboard_rows("RMSE difference to cslstm per horizon (overall)")["bat"]
     quoted = [f"{at_5s['bat']} against {at_5s['cslstm']} m RMSE at 5 s",
@@ -91,8 +96,7 @@ def test_readme_summary_real_scene_figures_are_the_transfer_leaderboards():
     """The summary's real-scene figures: the number of networks scored, the range of the BAT
     configurations and `cv` at 5 s, and the best physics row's paired cell, from the committed
     converge leaderboard of the CommonRoad scenes."""
-    text = (ROOT / "README.md").read_text()
-    summary = " ".join(text[text.index("## What it finds so far"):text.index("## Quick start")].split())
+    summary = readme_summary()
     board = LEADERBOARD.with_name("commonroad__deo2018__converge.md").read_text()
     table = board[board.index("### RMSE per horizon (overall)"):].split("\n\n")[2]
     networks, bat_5s, cv_5s, idm_5s = 0, [], None, None
