@@ -9,7 +9,7 @@ from pathlib import Path
 
 from benchmark import registry
 from benchmark.contracts import PROFILES
-from benchmark.errors import BenchError, UnknownName
+from benchmark.errors import BenchError, UnknownName, check_draws
 from benchmark.interrupt import Interrupted
 
 DEFAULT_DATASET = "sim-us101"
@@ -157,6 +157,7 @@ def cmd_leaderboard(args):
     from benchmark.leaderboard import folder_references, write_leaderboards
     from benchmark.results import load_results, require_runs_dir
 
+    check_draws(args.bootstrap)
     runs = require_runs_dir(args.runs)
     results = load_results(runs)
     if not results:
@@ -196,6 +197,7 @@ def cmd_audit(args):
 def cmd_rescore(args):
     from benchmark.audit import rescore_file
 
+    check_draws(args.bootstrap)
     paths = []
     for given in args.runs:
         runs = Path(given)

@@ -21,6 +21,14 @@ class BenchError(Exception):
         super().__init__(one_line(message))
 
 
+def check_draws(value, minimum: int = 0) -> int:
+    """`value` if it is a whole number of bootstrap draws >= `minimum`, else BenchError naming
+    --bootstrap (0 draws: tables without intervals)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise BenchError(f"--bootstrap {value}: expected an integer >= {minimum}")
+    return value
+
+
 class BadInput(BenchError):
     """Input data that cannot be read as the format it claims to be.
 

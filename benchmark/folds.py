@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmark.analyses import Analysis
-from benchmark.errors import BenchError
+from benchmark.errors import BenchError, check_draws
 from benchmark.files import write_text_atomic
 from benchmark.scoring import horizon_sums_summary
 
@@ -157,8 +157,7 @@ class FoldsAnalysis(Analysis):
     def run(self, args) -> list[Path]:
         from benchmark.results import load_results, require_runs_dir
 
-        if args.bootstrap < 1:
-            raise BenchError(f"--bootstrap {args.bootstrap}: expected at least 1 draw")
+        check_draws(args.bootstrap, minimum=1)
         pooled = pool_folds(load_results(require_runs_dir(args.runs)))
         if not pooled:
             raise BenchError(f"{args.runs}: no stored result has split_folds > 1 (run `bench run --set split_folds=5 "

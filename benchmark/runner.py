@@ -20,7 +20,7 @@ import numpy as np
 from benchmark import registry
 from benchmark.cache import cache_root, load_or_build, load_or_build_row_features
 from benchmark.contracts import PROFILES, FitContext, random_fraction
-from benchmark.errors import BadInput, BenchError
+from benchmark.errors import BadInput, BenchError, check_draws
 from benchmark.files import exclusive
 from benchmark.interrupt import raise_if_signalled
 from benchmark.predictions import PredictionWriter, preds_dir
@@ -140,8 +140,7 @@ def validate(cfg: RunConfig):
     fraction = cfg.train_fraction
     if not isinstance(fraction, int | float) or not math.isfinite(fraction) or not 0 < fraction <= 1:
         raise BenchError(f"--train-fraction {fraction}: expected a number in (0, 1]")
-    if isinstance(cfg.n_boot, bool) or not isinstance(cfg.n_boot, int) or cfg.n_boot < 0:
-        raise BenchError(f"--bootstrap {cfg.n_boot}: expected an integer >= 0")
+    check_draws(cfg.n_boot)
     if cfg.profile not in PROFILES:
         raise BenchError(f"--profile {cfg.profile}: expected one of {', '.join(PROFILES)}")
     adapter = registry.dataset(cfg.dataset)

@@ -864,6 +864,15 @@ def _run_ray_tasks(ray, sweep: Sweep, todo: list[Plan]) -> list[dict]:
     return outcomes
 
 
+def _whole_setting(settings: dict, name: str, default: int, source) -> int:
+    """settings[name] (default when absent) if it is a whole number; a float or a string is refused,
+    not truncated."""
+    value = settings.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise BenchError(f"{source}: {name} = {value!r}: expected an integer")
+    return value
+
+
 def sweep_from_args(args) -> tuple[Sweep, bool]:
     """The Sweep of `bench sweep` arguments (a FILE, or the grid on the command line)."""
     grid_given = any(getattr(args, k) is not None for k in ("models", "datasets", "seeds", "set_grid", "train_dataset",
@@ -894,9 +903,12 @@ def sweep_from_args(args) -> tuple[Sweep, bool]:
                         ("cpus_per_cell", args.cpus_per_cell)):
         if value is not None:
             settings[name] = value
+    source = args.file or "bench sweep"
+    n_boot, workers = (_whole_setting(settings, name, default, source) for name, default in (("bootstrap", 200),
+                                                                                            ("workers", 1)))
     try:
-        sweep = Sweep(cells=cells, out=Path(settings.get("out", "runs")), n_boot=int(settings.get("bootstrap", 200)),
-                      executor=str(settings.get("executor", "local")), workers=int(settings.get("workers", 1)),
+        sweep = Sweep(cells=cells, out=Path(settings.get("out", "runs")), n_boot=n_boot,
+                      executor=str(settings.get("executor", "local")), workers=workers,
                       address=settings.get("address"), cache_dir=settings.get("cache_dir"),
                       cpus_per_cell=settings.get("cpus_per_cell"), logs=args.logs)
     except (TypeError, ValueError) as exc:

@@ -193,6 +193,18 @@ def test_bad_result_file_is_one_line_naming_it(clean_run, tmp_path, capsys, comm
     assert str(path) in line and message in line
 
 
+@pytest.mark.parametrize("command", ["leaderboard", "rescore"])
+def test_negative_bootstrap_is_one_line_before_any_file_is_read_or_written(clean_run, tmp_path, capsys, command):
+    out, _, _ = clean_run
+    (path,) = out.glob("*.json")
+    before = path.read_bytes()
+    args = {"leaderboard": ["leaderboard", "--runs", str(out), "--out", str(tmp_path / "boards")],
+            "rescore": ["rescore", "--runs", str(out)]}[command]
+    assert main(args + ["--bootstrap", "-1"]) == 2
+    assert one_error_line(capsys.readouterr().err) == "bench: error: --bootstrap -1: expected an integer >= 0"
+    assert path.read_bytes() == before and not (tmp_path / "boards").exists()
+
+
 def test_result_files_have_normal_permissions(ngsim_dir, tmp_path):
     old = os.umask(0o022)
     try:

@@ -317,6 +317,24 @@ def test_sweep_file_with_an_unknown_profile_is_one_line_before_any_work(model, t
     assert not (cache / "sim-us101").exists() and not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("line, says", [
+    ('bootstrap = "abc"', "bootstrap = 'abc': expected an integer"),
+    ("bootstrap = 2.5", "bootstrap = 2.5: expected an integer"),      # not truncated to 2
+    ("workers = 1.5", "workers = 1.5: expected an integer"),
+    ("bootstrap = -1", "--bootstrap -1: expected an integer >= 0"),
+])
+def test_sweep_file_with_a_bad_count_is_one_line_before_any_work(line, says, tmp_path, capsys, monkeypatch):
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("BENCH_CACHE", str(cache))
+    sweep_file = tmp_path / "sweep.toml"
+    sweep_file.write_text(f'out = "{tmp_path / "out"}"\n{line}\n[[grid]]\nmodels = ["cv"]\n')
+    for extra in (["--dry-run"], []):
+        assert main(["sweep", str(sweep_file), "--no-progress"] + extra) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and err.endswith(says), err
+    assert not (cache / "sim-us101").exists() and not (tmp_path / "out").exists()
+
+
 def test_transfer_cells_equal_bench_run_with_a_training_dataset(serial, tmp_path, capsys):
     """Cells trained on one dataset and scored on another write exactly what `bench run
     --train-dataset` writes, and a rerun skips them."""
