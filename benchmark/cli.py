@@ -286,22 +286,30 @@ def cmd_data(args):
         meta = simulate(Path(args.out), minutes=minutes, seed=args.seed, progress=not args.no_progress)
         print(f"simulated {minutes:g} min (seed {args.seed}, SUMO {meta.get('sumo_version', '?')}) into {args.out}")
     elif args.data_cmd == "export":
+        from benchmark.data.base import checked_adapter
         from benchmark.data.ngsim_mat import export_cslstm_mat
         from benchmark.protocol import with_overrides
+        from benchmark.runner import sort_overrides
+        from benchmark.storage import check_writable_dir
 
-        adapter = registry.dataset(args.dataset)
-        sets = parse_sets(args.set)
-        options = {k: v for k, v in sets.items() if k in adapter.option_names}
-        protocol = with_overrides(registry.protocol(args.protocol), {k: v for k, v in sets.items() if k not in options})
+        base, sets = registry.protocol(args.protocol), parse_sets(args.set)
+        for key in sets:
+            if "." in key:
+                raise BenchError(f"--set {key}: bench data export takes protocol fields and {args.dataset} "
+                                 "options, not model options")
+        fields, options, _ = sort_overrides(sets, [], registry.dataset(args.dataset), base)
+        protocol = with_overrides(base, fields)
+        adapter = checked_adapter(args.dataset, args.data_dir, options)
+        check_writable_dir(args.out)
         data = adapter.load(args.data_dir, options, progress=not args.no_progress)
         for path in export_cslstm_mat(data, protocol, Path(args.out)):
             print(path)
     elif args.data_cmd == "stats":
+        from benchmark.data.base import checked_adapter
         from benchmark.data.stats import dataset_stats, format_stats
-        adapter = registry.dataset(args.dataset)
-        if not adapter.available:
-            raise BenchError(f"dataset '{args.dataset}' is not available: {adapter.unavailable_reason}")
-        data = adapter.load(args.data_dir, parse_sets(args.set), progress=not args.no_progress)
+        options = parse_sets(args.set)
+        data = checked_adapter(args.dataset, args.data_dir, options).load(args.data_dir, options,
+                                                                          progress=not args.no_progress)
         print(format_stats(dataset_stats(data)))
     elif args.data_cmd == "compare":
         from benchmark.data.compare import Side, compare_datasets

@@ -251,3 +251,34 @@ def test_bat_perf_imports_without_networkx(monkeypatch):
     with pytest.raises(BenchError, match=r"pip install 'bat-bench\[dev\]'"):
         module._networkx()
     monkeypatch.delitem(sys.modules, "bat.perf")
+
+
+BAD_DATA_COMMANDS = [
+    (["stats", "--set", "speed=2"], "--set speed: not a ngsim option; valid options: location"),
+    (["export", "--set", "speed=2"], "--set speed: not a protocol field, a ngsim option or MODEL.option"),
+    (["export", "--set", "hist_frames=0"], "--set hist_frames=0: expected an integer >= 1"),
+    (["export", "--set", "cv.lr=1"], "--set cv.lr: bench data export takes protocol fields and ngsim options"),
+    (["export", "--out", "FILE"], "--out FILE: exists and is not a directory"),
+    (["compare", "--out", "FILE"], "--out FILE: exists and is not a directory"),
+]
+
+
+@pytest.mark.parametrize("extra, message", BAD_DATA_COMMANDS, ids=[" ".join(e) for e, _ in BAD_DATA_COMMANDS])
+def test_bad_data_command_setting_is_one_line_before_the_data_is_read(ngsim_dir, tmp_path, capsys, monkeypatch,
+                                                                      extra, message):
+    from benchmark.data.ngsim import NgsimAdapter
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the data was read before the settings were checked")
+
+    monkeypatch.setattr(NgsimAdapter, "load", refuse)
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("x")
+    command, rest = extra[0], [str(a_file) if v == "FILE" else v for v in extra[1:]]
+    args = {"stats": ["data", "stats"],
+            "export": ["data", "export", "--format", "cslstm-mat", "--out", str(tmp_path / "mat")],
+            "compare": ["data", "compare", "--against", "ngsim", "--against-dir", str(ngsim_dir),
+                        "--out", str(tmp_path / "cmp")]}[command]
+    assert main(args + ["--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--no-progress"] + rest) == 2
+    assert message.replace("FILE", str(a_file)) in one_error_line(capsys.readouterr().err)
+    assert not (tmp_path / "mat").exists() and not (tmp_path / "cmp").exists()

@@ -6,7 +6,7 @@ import hashlib
 from abc import ABC, abstractmethod
 from pathlib import Path
 
-from benchmark.errors import BadInput
+from benchmark.errors import BadInput, BenchError
 from benchmark.tracks import TrackData  # the adapters' output type, defined in the core
 
 __all__ = ["DatasetAdapter", "TrackData", "require_dir"]
@@ -110,3 +110,21 @@ def require_dir(data_dir) -> Path:
     if not path.is_dir():
         raise BadInput(path, "no such directory")
     return path
+
+
+def checked_adapter(dataset: str, data_dir, options: dict, flag: str = "--set"):
+    """The registered adapter of `dataset` after the checks that need no data: a known name, an
+    available adapter, known options (`flag` names where they were given), an existing directory
+    when one is needed. BenchError otherwise, before anything is read."""
+    from benchmark import registry
+
+    adapter = registry.dataset(dataset)
+    if not adapter.available:
+        raise BenchError(f"dataset '{dataset}' is not available: {adapter.unavailable_reason}")
+    valid = tuple(adapter.option_names)
+    for key in options:
+        if key not in valid:
+            raise BenchError(f"{flag} {key}: not a {dataset} option; valid options: {', '.join(valid) or 'none'}")
+    if data_dir is not None or adapter.needs_data_dir:
+        require_dir(data_dir)
+    return adapter

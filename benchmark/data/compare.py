@@ -619,24 +619,6 @@ class Side:
     options: dict = field(default_factory=dict)
 
 
-def _adapter_for(side: Side, flag: str):
-    """The registered adapter, after the checks that need no data: known name, available,
-    known options, an existing directory when one is needed."""
-    from benchmark import registry
-    from benchmark.data.base import require_dir
-
-    adapter = registry.dataset(side.dataset)
-    if not adapter.available:
-        raise BenchError(f"dataset '{side.dataset}' is not available: {adapter.unavailable_reason}")
-    valid = tuple(adapter.option_names)
-    for key in side.options:
-        if key not in valid:
-            raise BenchError(f"{flag} {key}: not a {side.dataset} option; valid options: {', '.join(valid) or 'none'}")
-    if side.data_dir is not None or adapter.needs_data_dir:
-        require_dir(side.data_dir)
-    return adapter
-
-
 def compare_datasets(a: Side, b: Side, protocol: Protocol, out_dir, progress: bool = True,
                      rules: Rules = Rules()) -> tuple[dict, str, list]:
     """Load both datasets through their adapters, compare A against the reference B and write
@@ -644,9 +626,13 @@ def compare_datasets(a: Side, b: Side, protocol: Protocol, out_dir, progress: bo
     import json
     from pathlib import Path
 
+    from benchmark.data.base import checked_adapter
     from benchmark.results import safe_name
+    from benchmark.storage import check_writable_dir
 
-    adapters = (_adapter_for(a, "--set"), _adapter_for(b, "--against-set"))
+    adapters = tuple(checked_adapter(side.dataset, side.data_dir, side.options, flag)
+                     for side, flag in ((a, "--set"), (b, "--against-set")))
+    check_writable_dir(out_dir)
     profiles = []
     for side, adapter in zip((a, b), adapters, strict=True):
         data = adapter.load(side.data_dir, dict(side.options), progress=progress)
