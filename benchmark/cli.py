@@ -281,9 +281,9 @@ def cmd_perf(args):
 
 def cmd_data(args):
     if args.data_cmd == "simulate":
-        from benchmark.data.sumo_sim import DEFAULT_MINUTES, simulate
+        from benchmark.data.sumo_sim import DEFAULT_MINUTES, simulate_new
         minutes = DEFAULT_MINUTES if args.minutes is None else args.minutes
-        meta = simulate(Path(args.out), minutes=minutes, seed=args.seed, progress=not args.no_progress)
+        meta = simulate_new(args.out, minutes=minutes, seed=args.seed, progress=not args.no_progress)
         print(f"simulated {minutes:g} min (seed {args.seed}, SUMO {meta.get('sumo_version', '?')}) into {args.out}")
     elif args.data_cmd == "export":
         from benchmark.data.base import checked_adapter

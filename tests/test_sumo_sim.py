@@ -473,3 +473,51 @@ def test_another_sumo_release_is_warned_about_once(capsys, monkeypatch):
     (line,) = capsys.readouterr().err.splitlines()
     assert line.startswith(f"bench: warning: SUMO 1.29.0 is not {sumo_sim.PINNED_SUMO}, ")
     assert "eclipse-sumo==1.28.0" in line
+
+
+# --- bench data simulate --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("flags, says", [
+    (["--seed", "-3"], f"--seed -3: expected an integer >= 0 and <= {2 ** 32 - 1}"),
+    (["--seed", str(2 ** 32)], f"--seed {2 ** 32}: expected an integer >= 0 and <= {2 ** 32 - 1}"),
+    (["--minutes", "0"], "--minutes must be positive, got 0.0"),
+    (["--out", "FILE"], "--out FILE: exists and is not a directory"),
+    (["--out", "FULL"], "FULL: not empty: bench data simulate writes a new directory (remove it or name another)"),
+])
+def test_simulate_cli_refuses_bad_flags_in_one_line_before_sumo_runs(flags, says, tmp_path, capsys, monkeypatch):
+    from benchmark.cli import main
+
+    monkeypatch.setattr(sumo_sim, "simulate", lambda *a, **k: pytest.fail("SUMO ran before the flags were checked"))
+    places = {"FILE": tmp_path / "notes.txt", "FULL": tmp_path / "full"}
+    places["FILE"].write_text("x")
+    places["FULL"].mkdir()
+    (places["FULL"] / "trajectories-0750am-0805am.txt").write_text("1 2 3\n")
+    flags = [str(places.get(v, v)) for v in flags]
+    assert main(["data", "simulate", "--out", str(tmp_path / "new"), "--no-progress", *flags]) == 2
+    err = capsys.readouterr().err.strip()
+    for name, path in places.items():
+        says = says.replace(name, str(path))
+    assert err.count("\n") == 0 and err == f"bench: error: {says}", err
+    assert not (tmp_path / "new").exists()
+    assert [p.name for p in places["FULL"].iterdir()] == ["trajectories-0750am-0805am.txt"]
+
+
+def test_simulate_cli_writes_a_new_directory_atomically(tmp_path, capsys, monkeypatch):
+    """The files appear together, with meta.json, under the name given; nothing else is left."""
+    from benchmark.cli import main
+
+    seen = []
+    real = sumo_sim.simulate
+
+    def simulate(out_dir, **kwargs):
+        seen.append(Path(out_dir))
+        return real(out_dir, **kwargs)
+
+    monkeypatch.setattr(sumo_sim, "simulate", simulate)
+    out = tmp_path / "sim"
+    assert main(["data", "simulate", "--out", str(out), "--minutes", "0.5", "--seed", "2", "--no-progress"]) == 0
+    assert seen and seen[0] != out and seen[0].parent == out.parent      # simulated under a temporary name
+    assert sorted(p.name for p in out.iterdir()) == sorted([*sumo_sim.PERIOD_FILES, "meta.json"])
+    assert json.loads((out / "meta.json").read_text())["seed"] == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sim"]
+    assert "simulated 0.5 min (seed 2, SUMO" in capsys.readouterr().out

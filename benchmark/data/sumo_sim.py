@@ -824,9 +824,28 @@ def _check_matches(meta_path: Path, minutes: float, seed: int, version: str) -> 
                        "(use another --data-dir)")
 
 
-def _simulate_atomically(directory: Path, minutes: float, seed: int, progress: bool) -> None:
-    """Simulate into a sibling temporary directory renamed into place: no half-written dataset."""
+def _simulate_atomically(directory: Path, minutes: float, seed: int, progress: bool) -> dict:
+    """Simulate into a sibling temporary directory renamed into place: no half-written dataset.
+    Returns the meta."""
     from benchmark.files import atomic_dir
 
     with atomic_dir(directory) as tmp:     # an existing `directory` is empty (checked by the caller)
-        simulate(tmp, minutes=minutes, seed=seed, progress=progress)
+        return simulate(tmp, minutes=minutes, seed=seed, progress=progress)
+
+
+def simulate_new(out_dir, minutes: float = DEFAULT_MINUTES, seed: int = 0, progress: bool = True) -> dict:
+    """`bench data simulate`: check --minutes, --seed and --out before SUMO runs, then simulate
+    into `out_dir`, which must be new or empty, atomically. Returns the meta."""
+    from benchmark.options import Option
+    from benchmark.storage import check_writable_dir
+
+    try:
+        seed = Option(int, low=0, high=2 ** 32 - 1).parse(seed)
+    except ValueError as exc:
+        raise BenchError(f"--seed {seed}: {exc}") from None
+    periods(minutes)                                   # validates minutes
+    out_dir = Path(out_dir)
+    if out_dir.is_dir() and any(out_dir.iterdir()):
+        raise BadInput(out_dir, "not empty: bench data simulate writes a new directory (remove it or name another)")
+    check_writable_dir(out_dir)
+    return _simulate_atomically(out_dir, minutes, seed, progress)
