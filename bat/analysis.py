@@ -486,9 +486,11 @@ class BehaviourAnalysis(Analysis):
         from benchmark.cli import check_device, parse_sets
         from benchmark.results import safe_name
         from benchmark.runner import RunConfig, fitted_model, prepare_run, training_lock
+        from benchmark.storage import check_writable_dir
         from benchmark.units import FT
 
         check_device(args.device)
+        check_writable_dir(args.out)
         if args.folds < 2 or args.bootstrap < 1:
             raise BenchError(f"--folds {args.folds} --bootstrap {args.bootstrap}: need >= 2 folds and >= 1 resample")
         cls = registry.model(args.model)

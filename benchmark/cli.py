@@ -11,6 +11,7 @@ from benchmark import registry
 from benchmark.contracts import PROFILES
 from benchmark.errors import BenchError, UnknownName, check_draws
 from benchmark.interrupt import Interrupted
+from benchmark.storage import check_writable_dir
 
 DEFAULT_DATASET = "sim-us101"
 
@@ -158,6 +159,7 @@ def cmd_leaderboard(args):
     from benchmark.results import load_results, require_runs_dir
 
     check_draws(args.bootstrap)
+    check_writable_dir(args.out)
     runs = require_runs_dir(args.runs)
     results = load_results(runs)
     if not results:
@@ -176,10 +178,12 @@ def cmd_audit(args):
     from benchmark.results import load_results
 
     runs = Path(args.runs)
+    out = Path(args.out or runs)
+    if args.out:
+        check_writable_dir(out)
     results = load_results(runs) if runs.is_dir() else []
     if not results:
         raise no_results(runs)
-    out = Path(args.out or runs)
     out.mkdir(parents=True, exist_ok=True)
     for key, group in group_results(results).items():
         cap = (f"Convention audit on {key[0]}, protocol {key[1]}, profile {key[2]}: RMSE (m) of the stored test "
@@ -234,6 +238,7 @@ def cmd_plot(args):
     if args.kind not in ("rmse", "curves", "heatmap", "attention", *figures):
         raise UnknownName("figure", args.kind, ["rmse", "curves", "heatmap", "attention", *figures])
     out = Path(args.out)
+    check_writable_dir(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
     if args.kind in ("rmse", "curves", *figures):
@@ -290,7 +295,6 @@ def cmd_data(args):
         from benchmark.data.ngsim_mat import export_cslstm_mat
         from benchmark.protocol import with_overrides
         from benchmark.runner import sort_overrides
-        from benchmark.storage import check_writable_dir
 
         base, sets = registry.protocol(args.protocol), parse_sets(args.set)
         for key in sets:

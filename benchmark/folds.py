@@ -20,6 +20,7 @@ from benchmark.analyses import Analysis
 from benchmark.errors import BenchError, check_draws
 from benchmark.files import write_text_atomic
 from benchmark.scoring import horizon_sums_summary
+from benchmark.storage import check_writable_dir
 
 FOLD_FIELDS = ("split_folds", "split_fold")
 
@@ -158,6 +159,8 @@ class FoldsAnalysis(Analysis):
         from benchmark.results import load_results, require_runs_dir
 
         check_draws(args.bootstrap, minimum=1)
+        if args.out:
+            check_writable_dir(args.out)
         pooled = pool_folds(load_results(require_runs_dir(args.runs)))
         if not pooled:
             raise BenchError(f"{args.runs}: no stored result has split_folds > 1 (run `bench run --set split_folds=5 "

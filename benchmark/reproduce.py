@@ -18,6 +18,7 @@ from benchmark.errors import UnknownName
 from benchmark.files import write_text_atomic
 from benchmark.leaderboard import group_basename, group_results, write_leaderboards
 from benchmark.runner import RunConfig, run, validate
+from benchmark.storage import check_writable_dir
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,7 @@ def reproduce(name: str, base: RunConfig, tables_dir: Path, n_boot: int = 1000) 
     configs = chosen.configs(base)
     for cfg in configs:                  # every setting of every run checked before the first trains
         validate(cfg)
+    check_writable_dir(tables_dir, "--tables")
     results = []
     for cfg in configs:
         results += run(cfg)

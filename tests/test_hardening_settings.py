@@ -282,3 +282,31 @@ def test_bad_data_command_setting_is_one_line_before_the_data_is_read(ngsim_dir,
     assert main(args + ["--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--no-progress"] + rest) == 2
     assert message.replace("FILE", str(a_file)) in one_error_line(capsys.readouterr().err)
     assert not (tmp_path / "mat").exists() and not (tmp_path / "cmp").exists()
+
+
+OUT_FLAGS = {
+    "leaderboard": ["leaderboard", "--runs", "RUNS", "--out", "FILE"],
+    "audit": ["audit", "--runs", "RUNS", "--out", "FILE"],
+    "plot": ["plot", "rmse", "--runs", "RUNS", "--out", "FILE"],
+    "analyze folds": ["analyze", "folds", "--runs", "RUNS", "--out", "FILE"],
+    "analyze behaviour": ["analyze", "behaviour", "--dataset", "ngsim", "--data-dir", "NGSIM", "--out", "FILE"],
+    "reproduce": ["reproduce", "table3", "--dataset", "ngsim", "--data-dir", "NGSIM", "--out", "RUNS",
+                  "--tables", "FILE"],
+}
+
+
+@pytest.mark.parametrize("command", sorted(OUT_FLAGS))
+def test_an_output_folder_that_is_a_file_is_one_line_before_any_work(command, ngsim_dir, tmp_path, capsys,
+                                                                    no_loading, monkeypatch):
+    """Refused before any result is read or model trained: the results folder given is empty, so a
+    command that read it first would answer with another line."""
+    monkeypatch.setattr("benchmark.reproduce.run", lambda *a, **k: pytest.fail("a run started before --tables "
+                                                                              "was checked"))
+    a_file, runs = tmp_path / "notes.txt", tmp_path / "runs"
+    a_file.write_text("x")
+    runs.mkdir()
+    places = {"FILE": a_file, "RUNS": runs, "NGSIM": ngsim_dir}
+    assert main([str(places.get(v, v)) for v in OUT_FLAGS[command]]) == 2
+    flag = "--tables" if command == "reproduce" else "--out"
+    assert one_error_line(capsys.readouterr().err) == f"bench: error: {flag} {a_file}: exists and is not a directory"
+    assert not any(runs.iterdir())
