@@ -667,6 +667,8 @@ def run_sweep(sweep: Sweep, dry_run: bool = False, progress: bool = True, announ
         raise BenchError(f"--workers {sweep.workers}: expected 1 or more")
     if sweep.executor not in ("local", "ray"):
         raise BenchError(f"--executor {sweep.executor}: expected local or ray")
+    if sweep.cpus_per_cell is not None and sweep.cpus_per_cell < 1:
+        raise BenchError(f"--cpus-per-cell {sweep.cpus_per_cell}: expected 1 or more")
     if sweep.executor == "ray":
         from benchmark.errors import require
         require("ray", "ray", "bench sweep --executor ray")
@@ -864,10 +866,12 @@ def _run_ray_tasks(ray, sweep: Sweep, todo: list[Plan]) -> list[dict]:
     return outcomes
 
 
-def _whole_setting(settings: dict, name: str, default: int, source) -> int:
+def _whole_setting(settings: dict, name: str, default: int | None, source) -> int | None:
     """settings[name] (default when absent) if it is a whole number; a float or a string is refused,
     not truncated."""
     value = settings.get(name, default)
+    if value is None and default is None:
+        return None
     if isinstance(value, bool) or not isinstance(value, int):
         raise BenchError(f"{source}: {name} = {value!r}: expected an integer")
     return value
@@ -904,13 +908,13 @@ def sweep_from_args(args) -> tuple[Sweep, bool]:
         if value is not None:
             settings[name] = value
     source = args.file or "bench sweep"
-    n_boot, workers = (_whole_setting(settings, name, default, source) for name, default in (("bootstrap", 200),
-                                                                                            ("workers", 1)))
+    n_boot, workers, cpus = (_whole_setting(settings, name, default, source) for name, default in
+                             (("bootstrap", 200), ("workers", 1), ("cpus_per_cell", None)))
     try:
         sweep = Sweep(cells=cells, out=Path(settings.get("out", "runs")), n_boot=n_boot,
                       executor=str(settings.get("executor", "local")), workers=workers,
                       address=settings.get("address"), cache_dir=settings.get("cache_dir"),
-                      cpus_per_cell=settings.get("cpus_per_cell"), logs=args.logs)
+                      cpus_per_cell=cpus, logs=args.logs)
     except (TypeError, ValueError) as exc:
         raise BenchError(f"bench sweep: bad setting ({exc})") from None
     return sweep, args.dry_run

@@ -321,6 +321,8 @@ def test_sweep_file_with_an_unknown_profile_is_one_line_before_any_work(model, t
     ('bootstrap = "abc"', "bootstrap = 'abc': expected an integer"),
     ("bootstrap = 2.5", "bootstrap = 2.5: expected an integer"),      # not truncated to 2
     ("workers = 1.5", "workers = 1.5: expected an integer"),
+    ('cpus_per_cell = "2"', "cpus_per_cell = '2': expected an integer"),
+    ("cpus_per_cell = 0", "--cpus-per-cell 0: expected 1 or more"),     # was taken as the default
     ("bootstrap = -1", "--bootstrap -1: expected an integer >= 0"),
 ])
 def test_sweep_file_with_a_bad_count_is_one_line_before_any_work(line, says, tmp_path, capsys, monkeypatch):
