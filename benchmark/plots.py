@@ -319,8 +319,9 @@ def plot_attention_scene(arrays: dict, sample: int, out: Path, protocol_name: st
     BenchError if `arrays` has no `attention` (only BAT with its priority module stores it).
     """
     if "attention" not in arrays:
-        raise BenchError("these predictions store no 'attention' weights; only BAT models with the "
-                         "priority-aware module (bat, bat-cartesian, bat-nobehavior, bat-nointeraction) do")
+        raise BenchError(f"{'the predictions of ' + model if model else 'these predictions'} store no 'attention' "
+                         "weights: only a model with an attention over its neighbours writes them (BAT with its "
+                         "priority-aware module; not its ablations C and D)")
     row = _sample_row(arrays, sample)
     present = np.asarray(arrays["nbr_mask"][row], bool)
     positions = np.asarray(arrays["nbr_pos"][row])[present]             # (M, 2) x lateral, y longitudinal

@@ -186,8 +186,10 @@ def test_attention_scene_changes_with_the_attention(tmp_path):
 def test_attention_scene_needs_attention(tmp_path):
     arrays = make_arrays()
     del arrays["attention"]
-    with pytest.raises(BenchError, match="no 'attention'"):
+    with pytest.raises(BenchError, match="^these predictions store no 'attention'"):
         plots.plot_attention_scene(arrays, 2, tmp_path / "scene")
+    with pytest.raises(BenchError, match="^the predictions of cv store no 'attention'.*not its ablations C and D"):
+        plots.plot_attention_scene(arrays, 2, tmp_path / "scene", model="cv")
 
 
 def with_curve(result, val_losses, phases=None, stop="converged"):
