@@ -306,14 +306,21 @@ def test_sweep_refuses_what_bench_run_refuses_before_any_work(model, setting, sa
 def test_sweep_file_with_an_unknown_profile_is_one_line_before_any_work(model, tmp_path, capsys, monkeypatch):
     """`bench run` refuses an unknown profile in argparse; a sweep file (or the runner's API) gets it
     from `validate`, for a model with a trainer and for one without."""
+    assert_sweep_file_refused(f'[[grid]]\nmodels = ["{model}"]\nprofile = "nosuch"\n',
+                              "--profile nosuch: expected one of quick, paper, converge", tmp_path, capsys, monkeypatch)
+
+
+def assert_sweep_file_refused(body: str, says: str, tmp_path, capsys, monkeypatch):
+    """A sweep file of `body` (after its `out` line) is refused by a dry run and by a run in one line
+    ending with `says`, exit 2, before the world is simulated or anything is written."""
     cache = tmp_path / "cache"
     monkeypatch.setenv("BENCH_CACHE", str(cache))
     sweep_file = tmp_path / "sweep.toml"
-    sweep_file.write_text(f'out = "{tmp_path / "out"}"\n[[grid]]\nmodels = ["{model}"]\nprofile = "nosuch"\n')
+    sweep_file.write_text(f'out = "{tmp_path / "out"}"\n{body}')
     for extra in (["--dry-run"], []):
         assert main(["sweep", str(sweep_file), "--no-progress"] + extra) == 2
         err = capsys.readouterr().err.strip()
-        assert err.count("\n") == 0 and err.endswith("--profile nosuch: expected one of quick, paper, converge"), err
+        assert err.count("\n") == 0 and err.endswith(says), err
     assert not (cache / "sim-us101").exists() and not (tmp_path / "out").exists()
 
 
@@ -326,15 +333,7 @@ def test_sweep_file_with_an_unknown_profile_is_one_line_before_any_work(model, t
     ("bootstrap = -1", "--bootstrap -1: expected an integer >= 0"),
 ])
 def test_sweep_file_with_a_bad_count_is_one_line_before_any_work(line, says, tmp_path, capsys, monkeypatch):
-    cache = tmp_path / "cache"
-    monkeypatch.setenv("BENCH_CACHE", str(cache))
-    sweep_file = tmp_path / "sweep.toml"
-    sweep_file.write_text(f'out = "{tmp_path / "out"}"\n{line}\n[[grid]]\nmodels = ["cv"]\n')
-    for extra in (["--dry-run"], []):
-        assert main(["sweep", str(sweep_file), "--no-progress"] + extra) == 2
-        err = capsys.readouterr().err.strip()
-        assert err.count("\n") == 0 and err.endswith(says), err
-    assert not (cache / "sim-us101").exists() and not (tmp_path / "out").exists()
+    assert_sweep_file_refused(f'{line}\n[[grid]]\nmodels = ["cv"]\n', says, tmp_path, capsys, monkeypatch)
 
 
 def test_transfer_cells_equal_bench_run_with_a_training_dataset(serial, tmp_path, capsys):
