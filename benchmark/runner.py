@@ -229,7 +229,10 @@ def validate_transfer(cfg: RunConfig):
     protocol, test_adapter, options, model_options = validate(cfg)
     train_adapter = available_adapter(cfg.train_dataset)
     train_options = train_dataset_options(cfg.train_sets, train_adapter, cfg.train_dataset)
-    train_adapter.check_options(train_options)
+    try:
+        train_adapter.check_options(train_options)
+    except BenchError as exc:           # an adapter names its options as --set; these came as --train-set
+        raise BenchError(str(exc).replace("--set ", "--train-set ", 1)) from None
     check_bridgeable(protocol, (cfg.train_dataset, train_adapter, cfg.train_data_dir, train_options),
                      (cfg.dataset, test_adapter, cfg.data_dir, options))
     train_adapter.check_protocol(protocol)

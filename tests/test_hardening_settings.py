@@ -80,6 +80,8 @@ BAD_SETTINGS = [
     (["--dataset", "ngsim-mat"], "ngsim-mat files bring their own splits"),
     (["--dataset", "sim-us101", "--set", "seed=-1"], "sim-us101: --set seed=-1: expected an integer >= 0"),
     (["--dataset", "sim-us101", "--set", "noise=loud"], "sim-us101: --set noise=loud: expected one of"),
+    (["--train-dataset", "sim-us101", "--train-set", "minutes=-1"],
+     "sim-us101: --train-set minutes=-1: expected a number > 0"),
 ]
 
 
