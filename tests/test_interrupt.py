@@ -9,7 +9,10 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
 from benchmark.cli import main
+from benchmark.sweep import cores
 from tests.test_sweep import assert_same_results
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -60,8 +63,15 @@ def test_a_stopped_sweep_resumes_to_the_uninterrupted_result(ngsim_dir, tmp_path
     assert f"converge training resumes from its checkpoint at step {step}" in log
     capsys.readouterr()
     monkeypatch.setenv("BENCH_CACHE", str(tmp_path / "cache-serial"))
-    assert main(["run", "--models", "cslstm,cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--profile",
-                 "converge", "--out", str(tmp_path / "serial"), "--bootstrap", "20", "--no-progress"] + sets()) == 0
+    # the sweep's one worker trained with a thread per core; so does the serial run, whatever
+    # OMP_NUM_THREADS this process was started with (other threads, other float sums)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cores())
+    try:
+        assert main(["run", "--models", "cslstm,cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--profile",
+                     "converge", "--out", str(tmp_path / "serial"), "--bootstrap", "20", "--no-progress"] + sets()) == 0
+    finally:
+        torch.set_num_threads(threads)
     assert_same_results(out, tmp_path / "serial")
 
 
