@@ -20,6 +20,7 @@ import numpy as np
 from benchmark import registry
 from benchmark.cache import cache_root, load_or_build, load_or_build_row_features
 from benchmark.contracts import PROFILES, FitContext, random_fraction
+from benchmark.data.base import available_adapter
 from benchmark.errors import BadInput, BenchError, check_draws
 from benchmark.files import exclusive
 from benchmark.interrupt import raise_if_signalled
@@ -143,9 +144,7 @@ def validate(cfg: RunConfig):
     check_draws(cfg.n_boot)
     if cfg.profile not in PROFILES:
         raise BenchError(f"--profile {cfg.profile}: expected one of {', '.join(PROFILES)}")
-    adapter = registry.dataset(cfg.dataset)
-    if not adapter.available:
-        raise BenchError(f"dataset '{cfg.dataset}' is not available: {adapter.unavailable_reason}")
+    adapter = available_adapter(cfg.dataset)
     base = registry.protocol(cfg.protocol).validate()
     proto_sets, data_options, model_options = sort_overrides(cfg.sets, cfg.models, adapter, base)
     protocol = with_overrides(base, proto_sets)
@@ -155,13 +154,6 @@ def validate(cfg: RunConfig):
         cls.check_options(model_options[name])
     check_writable_dir(cfg.out)
     return protocol, adapter, data_options, model_options
-
-
-def available_adapter(name: str):
-    adapter = registry.dataset(name)
-    if not adapter.available:
-        raise BenchError(f"dataset '{name}' is not available: {adapter.unavailable_reason}")
-    return adapter
 
 
 def load_splits(name, adapter, data_dir, options, protocol, cfg):

@@ -112,15 +112,21 @@ def require_dir(data_dir) -> Path:
     return path
 
 
-def checked_adapter(dataset: str, data_dir, options: dict, flag: str = "--set"):
-    """The registered adapter of `dataset` after the checks that need no data: a known name, an
-    available adapter, known options (`flag` names where they were given), an existing directory
-    when one is needed. BenchError otherwise, before anything is read."""
+def available_adapter(dataset: str):
+    """The registered adapter of `dataset`, or BenchError if it is unknown or not available here."""
     from benchmark import registry
 
     adapter = registry.dataset(dataset)
     if not adapter.available:
         raise BenchError(f"dataset '{dataset}' is not available: {adapter.unavailable_reason}")
+    return adapter
+
+
+def checked_adapter(dataset: str, data_dir, options: dict, flag: str = "--set"):
+    """The registered adapter of `dataset` after the checks that need no data: a known name, an
+    available adapter, known options (`flag` names where they were given), an existing directory
+    when one is needed. BenchError otherwise, before anything is read."""
+    adapter = available_adapter(dataset)
     valid = tuple(adapter.option_names)
     for key in options:
         if key not in valid:
