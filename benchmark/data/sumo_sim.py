@@ -70,6 +70,7 @@ import pandas as pd
 from benchmark.data.base import DatasetAdapter
 from benchmark.data.tracking_noise import NoiseComponent
 from benchmark.errors import BadInput, BenchError
+from benchmark.options import Option
 from benchmark.units import FT
 
 STEP_S = 0.1                     # simulation step and output period (NGSIM's 10 Hz)
@@ -207,6 +208,9 @@ class Period:
     end_s: float
     main_veh_h: float
     ramp_veh_h: float
+
+
+SEED_OPTION = Option(int, low=0, high=2 ** 32 - 1)     # the simulation's seed: --set seed= and --seed
 
 
 def periods(minutes: float, world: World = DEFAULT_WORLD) -> list[Period]:
@@ -738,9 +742,7 @@ class SimUs101Adapter(DatasetAdapter):
     @staticmethod
     def parse_options(options: dict) -> tuple[float, int, str]:
         """(minutes, seed, noise) from `--set` values (strings or numbers), by the core's parser."""
-        from benchmark.options import Option
-
-        declared = {"minutes": Option(float, low=0, above=True), "seed": Option(int, low=0, high=2 ** 32 - 1),
+        declared = {"minutes": Option(float, low=0, above=True), "seed": SEED_OPTION,
                     "noise": Option(str, choices=NOISE_OPTIONS)}
         defaults = {"minutes": DEFAULT_MINUTES, "seed": 0, "noise": DEFAULT_NOISE}
         values = {}
@@ -836,11 +838,10 @@ def _simulate_atomically(directory: Path, minutes: float, seed: int, progress: b
 def simulate_new(out_dir, minutes: float = DEFAULT_MINUTES, seed: int = 0, progress: bool = True) -> dict:
     """`bench data simulate`: check --minutes, --seed and --out before SUMO runs, then simulate
     into `out_dir`, which must be new or empty, atomically. Returns the meta."""
-    from benchmark.options import Option
     from benchmark.storage import check_writable_dir
 
     try:
-        seed = Option(int, low=0, high=2 ** 32 - 1).parse(seed)
+        seed = SEED_OPTION.parse(seed)
     except ValueError as exc:
         raise BenchError(f"--seed {seed}: {exc}") from None
     periods(minutes)                                   # validates minutes
