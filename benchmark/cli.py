@@ -28,6 +28,8 @@ def parse_sets(pairs) -> dict:
 
 def no_results(runs) -> BenchError:
     """The error of a command that reads stored results from a directory holding none."""
+    if Path(runs).exists() and not Path(runs).is_dir():
+        return BenchError(f"{runs}: not a directory (expected stored results from `bench run`)")
     return BenchError(f"{runs}: no result files (*.json written by `bench run`)")
 
 
@@ -160,12 +162,14 @@ def cmd_leaderboard(args):
 
     check_draws(args.bootstrap)
     check_writable_dir(args.out)
+    asked = None if args.reference is None else [m.strip() for m in args.reference.split(",") if m.strip()]
+    if asked == []:
+        raise BenchError(f"--reference {args.reference!r}: expected one or more model names (MODEL[,MODEL])")
     runs = require_runs_dir(args.runs)
     results = load_results(runs)
     if not results:
         raise no_results(runs)
     references = folder_references(Path(args.out)) if args.reference is None else {}
-    asked = None if args.reference is None else [m.strip() for m in args.reference.split(",") if m.strip()]
     for path in write_leaderboards(results, Path(args.out), reference=asked, n_boot=args.bootstrap,
                                    references=references):
         print(path)
@@ -228,6 +232,29 @@ def cmd_reproduce(args):
         print(path)
 
 
+PLOT_FLAGS = {"rmse": ("runs", "split"), "curves": ("runs",), "heatmap": ("result", "sample", "rule"),
+              "attention": ("result", "sample", "rule")}
+REGISTERED_FIGURE_FLAGS = ("runs", "split")
+
+
+def check_plot_flags(args, registered: list[str], sample_rules) -> None:
+    """Refuse, in one line, a flag that figure `args.kind` would not read, and a bad --sample or --rule,
+    before any result or prediction is read. `registered`: the figures of the bench.figures group."""
+    flags_of = {**dict.fromkeys(registered, REGISTERED_FIGURE_FLAGS), **PLOT_FLAGS}
+    takes = flags_of[args.kind]
+    for flag in ("runs", "split", "result", "sample", "rule"):
+        if getattr(args, flag) is not None and flag not in takes:
+            readers = sorted(kind for kind, flags in flags_of.items() if flag in flags)
+            raise BenchError(f"bench plot {args.kind}: --{flag} is read by {', '.join(readers)} only "
+                             f"(bench plot {args.kind} takes {', '.join('--' + f for f in takes)})")
+    if args.sample is not None and args.rule is not None:
+        raise BenchError("bench plot: --sample picks the sample, --rule picks one for you; give one of them")
+    if args.sample is not None and args.sample < 0:
+        raise BenchError(f"--sample {args.sample}: expected a sample index >= 0")
+    if args.rule is not None and args.rule not in sample_rules:
+        raise UnknownName("sample rule", args.rule, list(sample_rules))
+
+
 def cmd_plot(args):
     from benchmark import plots
     from benchmark.leaderboard import group_basename, group_results
@@ -237,23 +264,25 @@ def cmd_plot(args):
     figures = registry.names("figure")          # registered by model packages (bench.figures)
     if args.kind not in ("rmse", "curves", "heatmap", "attention", *figures):
         raise UnknownName("figure", args.kind, ["rmse", "curves", "heatmap", "attention", *figures])
+    check_plot_flags(args, figures, plots.PICK_RULES)
     out = Path(args.out)
     check_writable_dir(out)
-    out.mkdir(parents=True, exist_ok=True)
     written = []
     if args.kind in ("rmse", "curves", *figures):
-        runs = Path(args.runs)
+        runs = Path(args.runs or "runs")
         results = load_results(runs) if runs.is_dir() else []
         if not results:
             raise no_results(runs)
+        split = args.split or "overall"
+        out.mkdir(parents=True, exist_ok=True)
         for key, group in group_results(results).items():
             if args.kind == "rmse":
-                written += plots.plot_rmse(group, out / f"rmse__{group_basename(key)}", split=args.split)
+                written += plots.plot_rmse(group, out / f"rmse__{group_basename(key)}", split=split)
             elif args.kind == "curves":
                 written += plots.plot_curves(group, out / f"curves__{group_basename(key)}")
             else:
                 figure = registry.load("figure", args.kind)
-                written += figure(group, out / f"{args.kind}__{group_basename(key)}", split=args.split)
+                written += figure(group, out / f"{args.kind}__{group_basename(key)}", split=split)
     else:
         if not args.result:
             raise BenchError(f"bench plot {args.kind}: needs --result RESULT.json")
@@ -263,8 +292,9 @@ def cmd_plot(args):
         if not result.get("predictions") or not preds.is_dir():
             raise BenchError(f"{preds}: no stored predictions next to {path.name}")
         arrays = load_predictions(preds)
-        sample = args.sample if args.sample is not None else plots.pick_sample(arrays, args.rule)
+        sample = args.sample if args.sample is not None else plots.pick_sample(arrays, args.rule or "lane-change")
         stem = out / f"{args.kind}__{path.stem}__sample{sample}"
+        out.mkdir(parents=True, exist_ok=True)
         proto = result["protocol"]
         if args.kind == "heatmap":
             written += plots.plot_mixture_heatmap(arrays, sample, stem, proto["name"], dataset=result["dataset"],
@@ -443,11 +473,11 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="figures: rmse | curves | heatmap | attention, or a registered one such as "
                         "threshold (PNG and PDF)")
     pl.add_argument("kind", help="rmse | curves | heatmap | attention | a figure of the bench.figures group")
-    pl.add_argument("--runs", default="runs", help="results directory (rmse, curves, registered figures)")
+    pl.add_argument("--runs", help="results directory (rmse, curves, registered figures; default: runs)")
     pl.add_argument("--result", help="one result JSON with stored predictions (heatmap, attention)")
-    pl.add_argument("--sample", type=int, help="test sample index (default: picked by --rule)")
-    pl.add_argument("--rule", default="lane-change", help="sample choice: lane-change | keep | any")
-    pl.add_argument("--split", default="overall", help="overall | keep | merge | left | right")
+    pl.add_argument("--sample", type=int, help="test sample index (heatmap, attention; default: picked by --rule)")
+    pl.add_argument("--rule", help="sample choice (heatmap, attention): lane-change (default) | keep | any")
+    pl.add_argument("--split", help="overall (default) | keep | merge | left | right (rmse, registered figures)")
     pl.add_argument("--out", default="plots")
     pl.set_defaults(func=cmd_plot)
 

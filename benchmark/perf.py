@@ -226,7 +226,9 @@ def run_perf(rows: int = 1_000_000, only: str | None = None, device: str = "cpu"
     if rows < 1:
         raise BenchError(f"--rows {rows}: expected a positive number of rows")
     available = groups()
-    chosen = [g for g in only.split(",") if g] if only else list(available)
+    chosen = list(available) if only is None else list(dict.fromkeys(g.strip() for g in only.split(",") if g.strip()))
+    if not chosen:
+        raise BenchError(f"--only {only!r}: expected one or more perf groups ({', '.join(available)})")
     for group in chosen:
         if group not in available:
             raise UnknownName("perf group", group, list(available))

@@ -185,7 +185,8 @@ def require_runs_dir(runs_dir: Path) -> Path:
     """`runs_dir` as a Path; BenchError in one line when it is not a directory."""
     runs_dir = Path(runs_dir)
     if not runs_dir.is_dir():
-        raise BenchError(f"{runs_dir}: no such directory (expected stored results from `bench run`)")
+        problem = "not a directory" if runs_dir.exists() else "no such directory"
+        raise BenchError(f"{runs_dir}: {problem} (expected stored results from `bench run`)")
     return runs_dir
 
 

@@ -312,3 +312,46 @@ def test_an_output_folder_that_is_a_file_is_one_line_before_any_work(command, ng
     flag = "--tables" if command == "reproduce" else "--out"
     assert one_error_line(capsys.readouterr().err) == f"bench: error: {flag} {a_file}: exists and is not a directory"
     assert not any(runs.iterdir())
+
+
+READER_MISUSES = [
+    (["perf", "--only", ","], "--only ',': expected one or more perf groups"),
+    (["perf", "--only", ""], "--only '': expected one or more perf groups"),
+    (["leaderboard", "--runs", "RUNS", "--out", "OUT", "--reference", ","],
+     "--reference ',': expected one or more model names"),
+    (["plot", "heatmap", "--result", "MISSING", "--split", "keep", "--out", "OUT"],
+     "bench plot heatmap: --split is read by rmse, threshold only"),
+    (["plot", "attention", "--result", "MISSING", "--runs", "RUNS", "--out", "OUT"],
+     "bench plot attention: --runs is read by curves, rmse, threshold only"),
+    (["plot", "rmse", "--runs", "RUNS", "--sample", "3", "--out", "OUT"],
+     "bench plot rmse: --sample is read by attention, heatmap only"),
+    (["plot", "curves", "--runs", "RUNS", "--split", "keep", "--out", "OUT"],
+     "bench plot curves: --split is read by rmse, threshold only"),
+    (["plot", "threshold", "--runs", "RUNS", "--rule", "keep", "--out", "OUT"],
+     "bench plot threshold: --rule is read by attention, heatmap only"),
+    (["plot", "heatmap", "--result", "MISSING", "--rule", "bogus", "--out", "OUT"],
+     "unknown sample rule 'bogus'; valid sample rules: any, keep, lane-change"),
+    (["plot", "heatmap", "--result", "MISSING", "--sample", "-2", "--out", "OUT"],
+     "--sample -2: expected a sample index >= 0"),
+    (["plot", "heatmap", "--result", "MISSING", "--sample", "2", "--rule", "any", "--out", "OUT"],
+     "--sample picks the sample, --rule picks one for you; give one of them"),
+    (["leaderboard", "--runs", "FILE", "--out", "OUT"], "FILE: not a directory (expected stored results"),
+    (["audit", "--runs", "FILE"], "FILE: not a directory (expected stored results"),
+    (["plot", "rmse", "--runs", "FILE", "--out", "OUT"], "FILE: not a directory (expected stored results"),
+    (["analyze", "folds", "--runs", "FILE", "--out", "OUT"], "FILE: not a directory (expected stored results"),
+]
+
+
+@pytest.mark.parametrize("args, message", READER_MISUSES, ids=[" ".join(a) for a, _ in READER_MISUSES])
+def test_reading_command_misuse_is_one_line_before_anything_is_read(args, message, tmp_path, capsys):
+    """RUNS holds one unreadable result and MISSING does not exist: a command that read either before
+    checking its flags would answer with that file's error instead."""
+    pytest.importorskip("matplotlib") if args[0] == "plot" else None
+    runs, a_file = tmp_path / "runs", tmp_path / "notes.txt"
+    runs.mkdir()
+    (runs / "broken.json").write_text("{")
+    a_file.write_text("x")
+    places = {"RUNS": runs, "FILE": a_file, "MISSING": tmp_path / "missing.json", "OUT": tmp_path / "out"}
+    assert main([str(places.get(v, v)) for v in args]) == 2
+    assert message.replace("FILE", str(a_file)) in one_error_line(capsys.readouterr().err)
+    assert not (tmp_path / "out").exists()
