@@ -112,7 +112,9 @@ def test_readme_summary_real_scene_figures_are_the_transfer_leaderboards():
             cv_5s = values[4].split()[0]
         if name.startswith("idm [desired_gap=current"):
             idm_5s = values[4].split()[0]
-    numbers = {1: "one", 12: "twelve", 14: "fourteen", 16: "sixteen", 18: "eighteen", 20: "twenty"}
+    numbers = dict(zip(range(12, 29), ("twelve thirteen fourteen fifteen sixteen seventeen eighteen nineteen twenty "
+                                       "twenty-one twenty-two twenty-three twenty-four twenty-five twenty-six "
+                                       "twenty-seven twenty-eight").split()))
     paired = board[board.index("### RMSE difference to cv [trained on sim-us101] per horizon (overall)"):]
     idm = next(cells(line) for line in paired.splitlines() if line.startswith("| idm [desired_gap=current"))
     assert f"the {numbers.get(networks, networks)} scored so far" in summary
