@@ -21,8 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmark.errors import BenchError
 from benchmark.files import atomic_dir, atomic_write
-from benchmark.storage import check_files, describe, file_record, record_files
+from benchmark.storage import check_files, check_writable_dir, describe, file_record, record_files
 from benchmark.windowing import SampleIndex, TrackArrays
 
 INDEX_VERSION = "1"
@@ -30,7 +31,20 @@ SCORING_ONLY = {"name", "description", "error_frame", "horizon", "mode", "horizo
 
 
 def cache_root() -> Path:
-    return Path(os.environ.get("BENCH_CACHE", Path.home() / ".cache" / "bat-bench"))
+    """BENCH_CACHE, or ~/.cache/bat-bench where it is unset or empty (an empty value is not the
+    current folder)."""
+    return Path(os.environ.get("BENCH_CACHE") or Path.home() / ".cache" / "bat-bench")
+
+
+def check_cache_root() -> Path:
+    """`cache_root()`, once it is known to be (or to be creatable as) a writable directory; else a
+    BenchError in one line that names BENCH_CACHE when the folder came from it."""
+    root = cache_root()
+    try:
+        check_writable_dir(root, flag="cache folder")
+    except BenchError as exc:
+        raise BenchError(f"{exc} (set by BENCH_CACHE)" if os.environ.get("BENCH_CACHE") else str(exc)) from None
+    return root
 
 
 def index_key(fingerprint: str, protocol) -> str:

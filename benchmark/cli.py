@@ -515,9 +515,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+CACHE_COMMANDS = {"run", "sweep", "reproduce", "analyze", "data"}   # those that read or write the cache
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.cmd in CACHE_COMMANDS:
+            from benchmark.cache import check_cache_root
+            check_cache_root()
         args.func(args)
     except Interrupted as exc:              # stopped on request, its work saved: not an error
         print(f"bench: {exc}", file=sys.stderr)

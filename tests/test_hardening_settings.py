@@ -355,3 +355,25 @@ def test_reading_command_misuse_is_one_line_before_anything_is_read(args, messag
     assert main([str(places.get(v, v)) for v in args]) == 2
     assert message.replace("FILE", str(a_file)) in one_error_line(capsys.readouterr().err)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_bench_cache_that_is_a_file_is_one_line_before_loading(ngsim_dir, tmp_path, capsys, no_loading,
+                                                                 monkeypatch):
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("x")
+    monkeypatch.setenv("BENCH_CACHE", str(a_file))
+    assert main(["run", "--models", "cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir),
+                 "--out", str(tmp_path / "runs"), "--no-progress"]) == 2
+    assert one_error_line(capsys.readouterr().err) == (f"bench: error: cache folder {a_file}: exists and is not "
+                                                       "a directory (set by BENCH_CACHE)")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_an_empty_bench_cache_is_the_default_folder_not_the_current_one(tmp_path, monkeypatch):
+    from benchmark.cache import cache_root
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setenv("BENCH_CACHE", "")
+    assert cache_root() == tmp_path / ".cache" / "bat-bench"
+    monkeypatch.delenv("BENCH_CACHE")
+    assert cache_root() == tmp_path / ".cache" / "bat-bench"
