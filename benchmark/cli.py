@@ -34,12 +34,18 @@ def no_results(runs) -> BenchError:
 
 
 def check_device(device: str):
-    if device.startswith("cuda"):
-        import torch
-        if not torch.cuda.is_available():
-            raise BenchError(f"--device {device}: torch reports no CUDA device on this machine")
-    elif device != "cpu":
+    """BenchError unless `device` is cpu, or cuda / cuda:N naming a CUDA device torch sees."""
+    kind, _, index = device.partition(":")
+    if device == "cpu":
+        return
+    if kind != "cuda" or (":" in device and not index.isdigit()):
         raise BenchError(f"--device {device}: expected cpu or cuda[:N]")
+    import torch
+    if not torch.cuda.is_available():
+        raise BenchError(f"--device {device}: torch reports no CUDA device on this machine")
+    count = torch.cuda.device_count()
+    if index and int(index) >= count:
+        raise BenchError(f"--device {device}: torch sees {count} CUDA device(s), cuda:0..cuda:{count - 1}")
 
 
 DEFAULT_RUN_SETS = {"test_stride": "10"}

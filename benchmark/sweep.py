@@ -710,7 +710,9 @@ def run_in_workers(cfg, jobs: int, progress: bool = True) -> list[dict]:
     that thread count; each model's output goes to its log under cfg.out/logs). Returns the
     result dicts in the order of cfg.models."""
     from benchmark.results import read_result
+    from benchmark.runner import validate
 
+    validate(cfg)       # a bad setting in the words of the serial run, not those of one of its cells
     spec = {"models": list(cfg.models), "datasets": [cfg.dataset], "seeds": [cfg.seed], "set": dict(cfg.sets),
             "protocol": cfg.protocol, "profile": cfg.profile, "device": cfg.device,
             "train_fraction": cfg.train_fraction}

@@ -377,3 +377,36 @@ def test_an_empty_bench_cache_is_the_default_folder_not_the_current_one(tmp_path
     assert cache_root() == tmp_path / ".cache" / "bat-bench"
     monkeypatch.delenv("BENCH_CACHE")
     assert cache_root() == tmp_path / ".cache" / "bat-bench"
+
+
+@pytest.mark.parametrize("device, cuda_devices, message", [
+    ("cpu", 0, None), ("cuda", 2, None), ("cuda:1", 2, None),
+    ("cuda:2", 2, "--device cuda:2: torch sees 2 CUDA device(s), cuda:0..cuda:1"),
+    ("cuda:abc", 2, "--device cuda:abc: expected cpu or cuda[:N]"),
+    ("cuda:", 2, "--device cuda:: expected cpu or cuda[:N]"),
+    ("cudax", 2, "--device cudax: expected cpu or cuda[:N]"),
+    ("CPU", 0, "--device CPU: expected cpu or cuda[:N]"),
+    ("cuda:0", 0, "--device cuda:0: torch reports no CUDA device on this machine"),
+])
+def test_device_names_are_checked_before_torch_is_asked_for_them(device, cuda_devices, message, monkeypatch):
+    import torch
+
+    from benchmark.cli import check_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda_devices > 0)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: cuda_devices)
+    if message is None:
+        check_device(device)
+    else:
+        with pytest.raises(BenchError) as caught:
+            check_device(device)
+        assert str(caught.value) == message
+
+
+def test_a_bad_setting_of_the_default_run_reads_as_in_a_serial_run(ngsim_dir, tmp_path, capsys, no_loading):
+    """The default run trains its models in worker processes, as the cells of a local sweep; a bad
+    setting is still named as the flag the user gave, not as one of those cells."""
+    assert main(["run", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--set", "horizon=banana",
+                 "--out", str(tmp_path / "runs"), "--no-progress"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line == "bench: error: --set horizon=banana: expected one of point, window"
