@@ -33,6 +33,7 @@ from statistics import median_high as median
 from benchmark.errors import BenchError, one_line
 from benchmark.files import atomic_dir, atomic_write
 from benchmark.interrupt import Interrupted, graceful_stop, ignore_signals, stop_was_requested
+from benchmark.storage import check_writable_dir
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 GRID_KEYS = {"models", "datasets", "dataset", "seeds", "set", "set_grid", "data_dir", "protocol", "profile",
@@ -660,15 +661,18 @@ class Progress:
 def run_sweep(sweep: Sweep, dry_run: bool = False, progress: bool = True, announce: str | None = None) -> list[dict]:
     """Plan, then run every cell that is not done; returns [{cell, status, error, seconds}].
     `announce` is printed once the plan has passed its checks (bad input fails before it)."""
-    if sweep.cache_dir:
-        sweep.cache_dir = str(Path(sweep.cache_dir).resolve())
-        os.environ["BENCH_CACHE"] = sweep.cache_dir
     if sweep.workers < 1:
         raise BenchError(f"--workers {sweep.workers}: expected 1 or more")
     if sweep.executor not in ("local", "ray"):
         raise BenchError(f"--executor {sweep.executor}: expected local or ray")
     if sweep.cpus_per_cell is not None and sweep.cpus_per_cell < 1:
         raise BenchError(f"--cpus-per-cell {sweep.cpus_per_cell}: expected 1 or more")
+    if sweep.cache_dir:
+        sweep.cache_dir = str(Path(sweep.cache_dir).resolve())
+        check_writable_dir(sweep.cache_dir, "--cache-dir")
+        os.environ["BENCH_CACHE"] = sweep.cache_dir
+    if sweep.logs:
+        check_writable_dir(sweep.logs, "--logs")
     if sweep.executor == "ray":
         from benchmark.errors import require
         require("ray", "ray", "bench sweep --executor ray")
@@ -919,4 +923,9 @@ def sweep_from_args(args) -> tuple[Sweep, bool]:
                       cpus_per_cell=cpus, logs=args.logs)
     except (TypeError, ValueError) as exc:
         raise BenchError(f"bench sweep: bad setting ({exc})") from None
+    # a sweep file may hold Ray settings for the runs that use Ray; a flag given for this run must be read
+    for flag, value in (("--address", args.address), ("--cpus-per-cell", args.cpus_per_cell)):
+        if value is not None and sweep.executor == "local":
+            raise BenchError(f"{flag} {value}: a setting of the Ray executor (--executor ray); the local executor "
+                             "runs --workers processes on this machine")
     return sweep, args.dry_run

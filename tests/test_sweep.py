@@ -401,3 +401,33 @@ def test_committed_transfer_sweep_scores_converged_networks_on_the_real_scenes()
     got = {(c.model, c.seed) for c in cells if not c.sets}
     assert {(m, s) for m in ("bat", "cslstm", "cslstm-m", "slstm") for s in (0, 1, 2)} <= got
     assert settings["out"] == "leaderboards/runs"
+
+
+@pytest.mark.parametrize("flags, says", [
+    (["--address", "auto"], "--address auto: a setting of the Ray executor (--executor ray)"),
+    (["--cpus-per-cell", "2"], "--cpus-per-cell 2: a setting of the Ray executor (--executor ray)"),
+    (["--cache-dir", "FILE"], "--cache-dir FILE: exists and is not a directory"),
+    (["--logs", "FILE"], "--logs FILE: exists and is not a directory"),
+])
+def test_sweep_flag_that_would_not_be_used_is_one_line_before_any_work(flags, says, tmp_path, capsys, monkeypatch):
+    """Given with the local executor, a Ray flag would be dropped; a cache or log folder that is a
+    file would fail only once the cells ran."""
+    cache, a_file = tmp_path / "cache", tmp_path / "notes.txt"
+    a_file.write_text("x")
+    monkeypatch.setenv("BENCH_CACHE", str(cache))
+    sweep_file = tmp_path / "sweep.toml"
+    sweep_file.write_text(f'out = "{tmp_path / "out"}"\n[[grid]]\nmodels = ["cv"]\n')
+    flags = [str(a_file) if f == "FILE" else f for f in flags]
+    for extra in (["--dry-run"], []):
+        assert main(["sweep", str(sweep_file), "--no-progress", *flags, *extra]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and says.replace("FILE", str(a_file)) in err, err
+    assert not (cache / "sim-us101").exists() and not (tmp_path / "out").exists()
+
+
+def test_a_sweep_file_may_hold_ray_settings_for_its_ray_runs(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("BENCH_CACHE", str(tmp_path / "cache"))
+    sweep_file = tmp_path / "sweep.toml"
+    sweep_file.write_text(f'out = "{tmp_path / "out"}"\ncpus_per_cell = 2\n[[grid]]\nmodels = ["cv"]\n')
+    assert main(["sweep", str(sweep_file), "--dry-run", "--no-progress"]) == 0
+    assert "1. cv on sim-us101, seed 0" in capsys.readouterr().out
