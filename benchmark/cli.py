@@ -194,12 +194,12 @@ def cmd_audit(args):
     results = load_results(runs) if runs.is_dir() else []
     if not results:
         raise no_results(runs)
-    out.mkdir(parents=True, exist_ok=True)
-    for key, group in group_results(results).items():
+    audited = [(key, group, audit(group, runs)) for key, group in group_results(results).items()]
+    out.mkdir(parents=True, exist_ok=True)        # once every group's predictions have been read
+    for key, group, rows in audited:
         cap = (f"Convention audit on {key[0]}, protocol {key[1]}, profile {key[2]}: RMSE (m) of the stored test "
                "predictions re-scored under each switch, and its change from the run's own scoring. 'as released' = "
                "oracle maneuvers + polar error (metres and radians mixed) + window-averaged horizons.")
-        rows = audit(group, runs)
         for fmt in ("md", "tex"):
             path = out / f"audit__{group_basename(key)}.{fmt}"
             write_text_atomic(path, render_audit(rows, group[0]["horizons_s"], fmt, cap))

@@ -119,14 +119,16 @@ def test_corrupt_row_features_are_rebuilt(tmp_path, capsys, how):
 
 @pytest.mark.parametrize("how", [zero_bytes, truncate, lambda p: p.unlink()])
 @pytest.mark.parametrize("command", ["rescore", "audit"])
-def test_corrupt_stored_predictions_are_one_line(clean_run, capsys, how, command):
+def test_corrupt_stored_predictions_are_one_line(clean_run, capsys, how, command, tmp_path):
     out, _, before = clean_run
     (preds,) = out.glob("*.preds")
     how(preds / "mu.npy")
-    assert main([command, "--runs", str(out)]) == 2
+    tables = ["--out", str(tmp_path / "tables")] if command == "audit" else []
+    assert main([command, "--runs", str(out), *tables]) == 2
     line = one_error_line(capsys.readouterr().err)
     assert "mu.npy" in line and "corrupted" in line
     assert overall(out) == before                                    # the result is left as it was
+    assert not (tmp_path / "tables").exists()                        # no empty tables folder either
 
 
 def test_intact_predictions_rescore_to_the_same_numbers(clean_run, capsys):
