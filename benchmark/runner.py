@@ -20,7 +20,7 @@ import numpy as np
 from benchmark import registry
 from benchmark.cache import cache_root, load_or_build, load_or_build_row_features
 from benchmark.contracts import PROFILES, FitContext, random_fraction
-from benchmark.data.base import available_adapter
+from benchmark.data.base import available_adapter, require_dir
 from benchmark.errors import BadInput, BenchError, check_draws
 from benchmark.files import exclusive
 from benchmark.interrupt import raise_if_signalled
@@ -228,6 +228,8 @@ def validate_transfer(cfg: RunConfig):
     check_bridgeable(protocol, (cfg.train_dataset, train_adapter, cfg.train_data_dir, train_options),
                      (cfg.dataset, test_adapter, cfg.data_dir, options))
     train_adapter.check_protocol(protocol)
+    if cfg.train_data_dir is not None or train_adapter.needs_data_dir:
+        require_dir(cfg.train_data_dir, "--train-data-dir")
     return protocol, test_adapter, options, model_options, train_adapter, train_options
 
 

@@ -410,3 +410,17 @@ def test_a_bad_setting_of_the_default_run_reads_as_in_a_serial_run(ngsim_dir, tm
                  "--out", str(tmp_path / "runs"), "--no-progress"]) == 2
     line = one_error_line(capsys.readouterr().err)
     assert line == "bench: error: --set horizon=banana: expected one of point, window"
+
+
+def test_a_missing_directory_is_named_by_the_flag_that_gives_it(ngsim_dir, tmp_path, capsys, no_loading):
+    """The reference dataset of `bench data compare` comes from --against-dir, the training dataset
+    of a transfer run from --train-data-dir: neither is reported as --data-dir."""
+    assert main(["data", "compare", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--against", "ngsim",
+                 "--out", str(tmp_path / "cmp"), "--no-progress"]) == 2
+    assert one_error_line(capsys.readouterr().err) == ("bench: error: --against-dir: this dataset needs "
+                                                       "--against-dir DIR (a directory of raw files)")
+    assert main(["run", "--models", "cv", "--dataset", "ngsim", "--data-dir", str(ngsim_dir), "--train-dataset",
+                 "highd", "--out", str(tmp_path / "runs"), "--no-progress"]) == 2
+    assert one_error_line(capsys.readouterr().err) == ("bench: error: --train-data-dir: this dataset needs "
+                                                       "--train-data-dir DIR (a directory of raw files)")
+    assert not (tmp_path / "cmp").exists() and not (tmp_path / "runs").exists()

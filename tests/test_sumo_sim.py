@@ -245,9 +245,10 @@ def test_sumo_failure_reports_sumo_message(tmp_path):
     assert "\n" not in str(info.value)
 
 
-def test_bad_minutes():
-    with pytest.raises(BenchError, match="positive"):
-        sumo_sim.periods(0)
+@pytest.mark.parametrize("minutes", [0, -1, float("nan"), sumo_sim.MAX_MINUTES + 1])
+def test_bad_minutes(minutes):
+    with pytest.raises(BenchError, match="expected a (number > 0 and <= 1440|finite number)"):
+        sumo_sim.periods(minutes)
 
 
 # --- pure helpers, closed-form cases ------------------------------------------------------------
@@ -480,7 +481,9 @@ def test_another_sumo_release_is_warned_about_once(capsys, monkeypatch):
 @pytest.mark.parametrize("flags, says", [
     (["--seed", "-3"], f"--seed -3: expected an integer >= 0 and <= {2 ** 32 - 1}"),
     (["--seed", str(2 ** 32)], f"--seed {2 ** 32}: expected an integer >= 0 and <= {2 ** 32 - 1}"),
-    (["--minutes", "0"], "--minutes must be positive, got 0.0"),
+    (["--minutes", "0"], "--minutes 0.0: expected a number > 0 and <= 1440"),
+    (["--minutes", "nan"], "--minutes nan: expected a finite number"),
+    (["--minutes", "1e9"], "--minutes 1000000000.0: expected a number > 0 and <= 1440"),   # was a MemoryError
     (["--out", "FILE"], "--out FILE: exists and is not a directory"),
     (["--out", "FULL"], "FULL: not empty: bench data simulate writes a new directory (remove it or name another)"),
 ])

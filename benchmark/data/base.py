@@ -102,10 +102,10 @@ class DatasetAdapter(ABC):
         return h.hexdigest()[:20]
 
 
-def require_dir(data_dir) -> Path:
-    """The directory as a Path, or BadInput if it is missing."""
+def require_dir(data_dir, flag: str = "--data-dir") -> Path:
+    """The directory as a Path, or BadInput if it is missing (`flag`: the option that gives it)."""
     if data_dir is None:
-        raise BadInput("--data-dir", "this dataset needs --data-dir DIR (a directory of raw files)")
+        raise BadInput(flag, f"this dataset needs {flag} DIR (a directory of raw files)")
     path = Path(data_dir)
     if not path.is_dir():
         raise BadInput(path, "no such directory")
@@ -122,15 +122,16 @@ def available_adapter(dataset: str):
     return adapter
 
 
-def checked_adapter(dataset: str, data_dir, options: dict, flag: str = "--set"):
+def checked_adapter(dataset: str, data_dir, options: dict, flag: str = "--set", dir_flag: str = "--data-dir"):
     """The registered adapter of `dataset` after the checks that need no data: a known name, an
     available adapter, known options (`flag` names where they were given), an existing directory
-    when one is needed. BenchError otherwise, before anything is read."""
+    when one is needed (`dir_flag` names where it is given). BenchError otherwise, before anything
+    is read."""
     adapter = available_adapter(dataset)
     valid = tuple(adapter.option_names)
     for key in options:
         if key not in valid:
             raise BenchError(f"{flag} {key}: not a {dataset} option; valid options: {', '.join(valid) or 'none'}")
     if data_dir is not None or adapter.needs_data_dir:
-        require_dir(data_dir)
+        require_dir(data_dir, dir_flag)
     return adapter

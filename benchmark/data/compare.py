@@ -630,8 +630,8 @@ def compare_datasets(a: Side, b: Side, protocol: Protocol, out_dir, progress: bo
     from benchmark.results import safe_name
     from benchmark.storage import check_writable_dir
 
-    adapters = tuple(checked_adapter(side.dataset, side.data_dir, side.options, flag)
-                     for side, flag in ((a, "--set"), (b, "--against-set")))
+    adapters = tuple(checked_adapter(side.dataset, side.data_dir, side.options, flag, dir_flag)
+                     for side, flag, dir_flag in ((a, "--set", "--data-dir"), (b, "--against-set", "--against-dir")))
     check_writable_dir(out_dir)
     profiles = []
     for side, adapter in zip((a, b), adapters, strict=True):

@@ -211,12 +211,16 @@ class Period:
 
 
 SEED_OPTION = Option(int, low=0, high=2 ** 32 - 1)     # the simulation's seed: --set seed= and --seed
+MAX_MINUTES = 24 * 60.0         # a day of study time: 32 default worlds, about 12 GB of NGSIM text files
+MINUTES_OPTION = Option(float, low=0, above=True, high=MAX_MINUTES)   # --set minutes= and --minutes
 
 
 def periods(minutes: float, world: World = DEFAULT_WORLD) -> list[Period]:
     """Three equal periods covering `minutes` of study time; the warm-up uses period 1's demand."""
-    if not minutes > 0:
-        raise BenchError(f"--minutes must be positive, got {minutes}")
+    try:
+        minutes = MINUTES_OPTION.parse(minutes)
+    except ValueError as exc:
+        raise BenchError(f"--minutes {minutes}: {exc}") from None
     length = minutes * 60.0 / 3
     demand = zip(PERIOD_FILES, world.main_veh_h, world.ramp_veh_h, strict=True)
     return [Period(f, WARMUP_S + i * length, WARMUP_S + (i + 1) * length, m, r)
@@ -742,7 +746,7 @@ class SimUs101Adapter(DatasetAdapter):
     @staticmethod
     def parse_options(options: dict) -> tuple[float, int, str]:
         """(minutes, seed, noise) from `--set` values (strings or numbers), by the core's parser."""
-        declared = {"minutes": Option(float, low=0, above=True), "seed": SEED_OPTION,
+        declared = {"minutes": MINUTES_OPTION, "seed": SEED_OPTION,
                     "noise": Option(str, choices=NOISE_OPTIONS)}
         defaults = {"minutes": DEFAULT_MINUTES, "seed": 0, "noise": DEFAULT_NOISE}
         values = {}
