@@ -494,18 +494,16 @@ class BehaviourAnalysis(Analysis):
         if args.folds < 2 or args.bootstrap < 1:
             raise BenchError(f"--folds {args.folds} --bootstrap {args.bootstrap}: need >= 2 folds and >= 1 resample")
         cls = registry.model(args.model)
+        learned = not args.no_learned
+        if learned and not (hasattr(cls, "behaviour_vectors") and getattr(cls, "use_behaviour", True)):
+            raise BenchError(f"--model {args.model}: has no learned behaviour vector (no behaviour-aware module); "
+                             "give a BAT that has one (bat, bat-cartesian, bat-nopriority, ...) or --no-learned")
         cfg = RunConfig(models=[args.model], dataset=args.dataset, data_dir=args.data_dir, protocol=args.protocol,
                         sets=parse_sets(args.set), seed=args.seed, profile=args.profile, device=args.device,
                         progress=not args.no_progress)
         prep = prepare_run(cfg)
         data = registry.dataset(args.dataset).load(args.data_dir, prep.options, progress=cfg.progress)
         driver_styles(data)                                       # fail early on a dataset without styles
-        learned = not args.no_learned
-        notes = []
-        if learned and not hasattr(cls, "behaviour_vectors"):
-            learned = False
-            notes.append(f"learned behaviour vector: not measured, model '{args.model}' has no "
-                         "behaviour_vectors(batch)")
         if learned:
             with training_lock(cfg, args.model, prep):
                 predictor, _, splits, _, _ = fitted_model(cfg, args.model, prep)
@@ -533,7 +531,7 @@ class BehaviourAnalysis(Analysis):
             graph_source = (f"bat.graph on the ego and its grid neighbours (BAT's graph as first implemented), "
                             f"r = {radius_m / FT:g} ft")
         report |= {"dataset": args.dataset, "data_fingerprint": prep.meta["fingerprint"], "protocol": protocol.name,
-                   "profile": args.profile, "model": args.model, "graph_features_from": graph_source, "notes": notes}
+                   "profile": args.profile, "model": args.model, "graph_features_from": graph_source, "notes": []}
         counts = ", ".join(f"{c} {n}" for c, n in zip(report["classes"], report["class_counts"]))
         caption = (f"Driver-style probe on {args.dataset} (data fingerprint {prep.meta['fingerprint']}), the test "
                    f"split of protocol {protocol.name}: {report['vehicles']} test vehicles ({counts}), "
@@ -553,7 +551,6 @@ class BehaviourAnalysis(Analysis):
             if args.profile == "quick":
                 caption += (" Profile quick: 320 training steps, far from converged; the learned vector of a "
                             "converged BAT may carry more.")
-        caption += "".join(f" Note: {n}." for n in notes)
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         stem = out / f"behaviour__{safe_name(args.dataset)}__{safe_name(protocol.name)}__{args.profile}"

@@ -142,3 +142,18 @@ def test_cli_dispatches_registered_analyses(capsys):
         main(["analyze", "behaviour", "--help"])
     assert done.value.code == 0
     assert "--no-learned" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("model", ["cslstm", "bat-nobehavior"])
+def test_a_model_without_a_learned_behaviour_vector_is_refused_before_any_work(model, tmp_path, capsys,
+                                                                               monkeypatch):
+    """Without --no-learned the probe needs the model's learned vector: a model without one used to be
+    trained (bat-nobehavior, then failing) or probed without it; now one line before the data is made."""
+    from benchmark import runner
+    from benchmark.cli import main
+
+    monkeypatch.setattr(runner, "prepare_run", lambda *a, **k: pytest.fail("data prepared before the check"))
+    assert main(["analyze", "behaviour", "--model", model, "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--model {model}: has no learned behaviour vector" in err and "--no-learned" in err
+    assert not (tmp_path / "out").exists()
