@@ -637,25 +637,55 @@ def prepare_indexes(plans: list[Plan], out, n_boot: int, progress: bool = True):
 
 
 class Progress:
+    """The sweep's one-line progress. `estimates`: cell key -> its dry-run estimate in seconds (None:
+    unknown); the executor calls `begin(key)` when a worker takes a cell and `end(key)` when it returns."""
+
     def __init__(self, total: int, workers: int, estimates: dict):
-        self.total, self.workers, self.estimates = total, workers, estimates
+        self.total, self.workers = total, workers
+        self.pending = dict(estimates)        # the unfinished cells' estimates
+        self.began: dict = {}                 # key -> perf_counter() when its worker took it
         self.done, self.failed, self.stopped, self.start, self.durations = 0, 0, 0, time.perf_counter(), []
         self.started: int | None = None       # cells handed to a worker, where the executor counts them
+
+    def begin(self, key) -> None:
+        self.began[key] = time.perf_counter()
+        self.started = (self.started or 0) + 1
+
+    def end(self, key) -> None:
+        self.pending.pop(key, None)
+        self.began.pop(key, None)
+
+    def remaining_s(self) -> float | None:
+        """Wall seconds left: every unfinished cell's estimate (where it has none, the mean time of
+        the cells finished so far), less what a running cell has already run, laid out on the
+        workers as `wall_seconds` does; None while some cell has no estimate and none has finished."""
+        left = self.total - (self.done + self.failed + self.stopped)
+        fallback = sum(self.durations) / len(self.durations) if self.durations else None
+        now = time.perf_counter()
+        running, waiting = [], []
+        for key, estimate in self.pending.items():
+            estimate = fallback if estimate is None else estimate
+            if estimate is None:
+                return None
+            if key in self.began:
+                running.append(max(0.0, estimate - (now - self.began[key])))
+            else:
+                waiting.append(estimate)
+        unknown = left - len(self.pending)    # cells the executor gave no estimate for (Ray)
+        if unknown > 0:
+            if fallback is None:
+                return None
+            waiting += [fallback] * unknown
+        return wall_seconds(running + waiting, self.workers) if running or waiting else 0.0
 
     def line(self, what: str) -> str:
         finished = self.done + self.failed + self.stopped
         left = self.total - finished
         running = min(self.workers, left) if self.started is None else self.started - finished
         elapsed = time.perf_counter() - self.start
-        if self.durations:
-            per_cell = sum(self.durations) / len(self.durations)
-            remaining = per_cell * left / max(1, self.workers)
-        else:
-            known = [v for v in self.estimates.values() if v is not None]
-            remaining = sum(known) / max(1, self.workers) if known else None
         stopped = f", {self.stopped} stopped" if self.stopped else ""
         return (f"sweep: [{self.done} done, {running} running, {self.failed} failed{stopped}, {left - running} "
-                f"waiting] {fmt_seconds(elapsed)} elapsed, ~{fmt_seconds(remaining)} left; {what}")
+                f"waiting] {fmt_seconds(elapsed)} elapsed, ~{fmt_seconds(self.remaining_s())} left; {what}")
 
 
 def run_sweep(sweep: Sweep, dry_run: bool = False, progress: bool = True, announce: str | None = None) -> list[dict]:
@@ -772,7 +802,7 @@ def run_local(sweep: Sweep, todo: list[Plan]) -> list[dict]:
                     p = waiting.pop(0)
                     running[pool.submit(run_cell, p.cell, str(sweep.out), sweep.n_boot, str(log_path(sweep, p)),
                                         threads)] = p
-                    track.started = (track.started or 0) + 1
+                    track.begin(id(p))
                 if not running:
                     break
                 finished, _ = wait(running, timeout=1.0, return_when=FIRST_COMPLETED)
@@ -802,6 +832,7 @@ def _outcome(future) -> dict:
 
 
 def _record(track: Progress, p: Plan, outcome: dict, log: Path) -> dict:
+    track.end(id(p))
     if outcome["status"] == "failed":
         track.failed += 1
         what = f"FAILED {p.cell.label()}: {outcome['error']}"

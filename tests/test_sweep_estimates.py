@@ -124,3 +124,38 @@ def test_a_cell_running_elsewhere_is_named_with_its_last_checkpoint():
     listing = describe([busy], workers=2)
     assert ("running in another process (pid 22618, since 2026-12-17 21:36:29 UTC), last checkpoint at step "
             "7,500 of at most 20,000 (nll phase, 2h58m trained)") in listing
+
+
+def test_progress_left_counts_each_cells_estimate_and_what_the_running_ones_have_run(monkeypatch):
+    """Worked by hand: two workers, cells A (estimate 100 s), B (3,000 s), C (unknown), D (50 s).
+    At t = 0 A and B start; at t = 40, A finishes after 40 s and C starts (C's estimate: the mean
+    finished time, 40 s): left B 3,000 - 40 = 2,960, C 40, D 50 -> workers free at 2,960 and 90:
+    2,960 s. Before anything has finished, an unknown estimate makes the time left unknown."""
+    from benchmark import sweep as sweep_module
+    from benchmark.sweep import Progress
+
+    clock = [0.0]
+    monkeypatch.setattr(sweep_module.time, "perf_counter", lambda: clock[0])
+    track = Progress(4, 2, {"A": 100.0, "B": 3000.0, "C": None, "D": 50.0})
+    track.begin("A")
+    track.begin("B")
+    assert track.remaining_s() is None
+    clock[0] = 40.0
+    track.end("A")
+    track.done, track.durations = 1, [40.0]
+    track.begin("C")
+    assert track.remaining_s() == 2960.0
+    assert "1 done, 2 running, 0 failed, 1 waiting] 40s elapsed, ~49m20s left" in track.line("x")
+    clock[0] = 4000.0                           # B overran its estimate: it counts as about to finish
+    assert track.remaining_s() == 50.0
+
+
+def test_progress_of_cells_without_estimates_uses_the_finished_cells_mean(monkeypatch):
+    from benchmark import sweep as sweep_module
+    from benchmark.sweep import Progress
+
+    monkeypatch.setattr(sweep_module.time, "perf_counter", lambda: 0.0)
+    track = Progress(5, 2, {})                  # Ray: no per-cell estimates, no begin() calls
+    assert track.remaining_s() is None
+    track.done, track.durations = 1, [60.0]
+    assert track.remaining_s() == wall_seconds([60.0] * 4, 2) == 120.0
