@@ -7,6 +7,7 @@ per column is bold; reported rows come below a rule, marked "reported".
 from __future__ import annotations
 
 import csv
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -251,10 +252,17 @@ def folder_references(out_dir: Path) -> dict:
     path = Path(out_dir) / SETTINGS_FILE
     if not path.exists():
         return {}
+    from benchmark.contracts import PROFILES
+
     try:
-        table = tomllib.loads(path.read_text()).get("reference", {})
+        settings = tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise BenchError(f"{path}: not valid TOML ({one_line(exc)})") from None
+    unknown = sorted(set(settings) - {"reference"})
+    if unknown:
+        raise BenchError(f"{path}: unknown setting {', '.join(unknown)} (it holds a [reference] table only)")
+    table = settings.get("reference", {})
+
     def labels(value):
         value = [value] if isinstance(value, str) else value
         return value if isinstance(value, list) and value and all(isinstance(v, str) for v in value) else None
@@ -262,6 +270,9 @@ def folder_references(out_dir: Path) -> dict:
     if not isinstance(table, dict) or not all(labels(v) for v in table.values()):
         raise BenchError(f"{path}: [reference] must map profile names to a model label or a list of them, e.g. "
                          "converge = [\"bat\", \"cslstm\"]")
+    for profile in table:
+        if profile not in PROFILES:
+            raise BenchError(f"{path}: [reference] {profile}: not a profile (expected {', '.join(PROFILES)})")
     return {profile: labels(value) for profile, value in table.items()}
 
 
@@ -280,6 +291,11 @@ def write_leaderboards(results: list[dict], out_dir: Path, reference: str | list
         if not any(_is_reference(r, wanted) for g in groups.values() for r in g):
             found = sorted({label(r) for r in results})
             raise BenchError(f"--reference {wanted}: no stored result of that model; models: {', '.join(found)}")
+    for profile, wanted in (references or {}).items() if asked is None else ():
+        for name in wanted:
+            if not any(_is_reference(r, name) for key, g in groups.items() if key[2] == profile for r in g):
+                print(f"bench: warning: {SETTINGS_FILE} [reference] {profile}: no stored {profile} result is "
+                      f"'{name}', so no table compares with it", file=sys.stderr)
     written = []
     for key, group in groups.items():
         wanted = asked if asked is not None else (references or {}).get(key[2], [])

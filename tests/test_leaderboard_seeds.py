@@ -169,16 +169,27 @@ def test_the_folders_settings_file_names_the_reference_per_profile(tmp_path, cap
     assert "RMSE difference to" not in (out / "toy__deo2018__quick.md").read_text()
     # a list: one paired table per reference the group holds, in the listed order
     (out / "leaderboards.toml").write_text('[reference]\nquick = ["cv", "absent", "bat"]\n')
+    capsys.readouterr()
     assert main(args) == 0
     md = (out / "toy__deo2018__quick.md").read_text()
     assert md.index("RMSE difference to cv per horizon (overall)") < md.index("RMSE difference to bat per horizon")
     assert "RMSE difference to absent" not in md
+    # a label that no result of its profile has is rendered without, but not silently
+    assert ("bench: warning: leaderboards.toml [reference] quick: no stored quick result is 'absent', so no table "
+            "compares with it") in capsys.readouterr().err
     for bad in ("quick = 3", "quick = []", 'quick = ["bat", 3]'):
         (out / "leaderboards.toml").write_text(f"[reference]\n{bad}\n")
         capsys.readouterr()
         assert main(args) == 2
         assert "leaderboards.toml: [reference] must map profile names to a model label or a list of them" \
             in capsys.readouterr().err
+    for bad, says in (('[reference]\nquik = "bat"', "[reference] quik: not a profile (expected quick, paper, "
+                                                     "converge)"),
+                      ('[refrence]\nquick = "bat"', "unknown setting refrence (it holds a [reference] table only)")):
+        (out / "leaderboards.toml").write_text(bad + "\n")
+        assert main(args) == 2                              # a typo was a silently missing table
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and says in err, err
 
 
 def test_runner_per_vehicle_sums_add_up_to_the_split_sums(ngsim_dir, tmp_path):
