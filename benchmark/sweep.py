@@ -142,6 +142,9 @@ def _names(value, what) -> list[str]:
 def parse_set_grid(pairs) -> dict:
     """['horizon=point,window'] (or a TOML table {key: [values]}) -> {key: [values]}."""
     if isinstance(pairs, dict):
+        for key, values in pairs.items():
+            if values == []:                 # no cell at all, not a grid without this setting
+                raise BenchError(f"set_grid {key} = []: no value (give one or more)")
         return {str(k): [str(v) for v in (vs if isinstance(vs, list) else [vs])] for k, vs in pairs.items()}
     out = {}
     for pair in pairs or []:

@@ -336,6 +336,12 @@ def test_sweep_file_with_a_bad_count_is_one_line_before_any_work(line, says, tmp
     assert_sweep_file_refused(f'{line}\n[[grid]]\nmodels = ["cv"]\n', says, tmp_path, capsys, monkeypatch)
 
 
+def test_a_set_grid_without_values_is_refused_not_dropped(tmp_path, capsys, monkeypatch):
+    """`set_grid = {horizon = []}` is a product with no cell; it used to run the grid without the setting."""
+    assert_sweep_file_refused('[[grid]]\nmodels = ["cv"]\nset_grid = {horizon = []}\n',
+                              "set_grid horizon = []: no value (give one or more)", tmp_path, capsys, monkeypatch)
+
+
 def test_transfer_cells_equal_bench_run_with_a_training_dataset(serial, tmp_path, capsys):
     """Cells trained on one dataset and scored on another write exactly what `bench run
     --train-dataset` writes, and a rerun skips them."""
