@@ -136,7 +136,10 @@ def _names(value, what) -> list[str]:
     names = [str(x).strip() for x in items if str(x).strip()]
     if not names:
         raise BenchError(f"{what}: expected one or more comma-separated names, got '{value}'")
-    return list(dict.fromkeys(names))
+    twice = next((n for n in names if names.count(n) > 1), None)
+    if twice is not None:                       # as `bench run --models`: likely a typo for another name
+        raise BenchError(f"{what} {','.join(names)}: {twice} is named twice")
+    return names
 
 
 def parse_set_grid(pairs) -> dict:

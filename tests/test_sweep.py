@@ -437,3 +437,11 @@ def test_a_sweep_file_may_hold_ray_settings_for_its_ray_runs(tmp_path, capsys, m
     sweep_file.write_text(f'out = "{tmp_path / "out"}"\ncpus_per_cell = 2\n[[grid]]\nmodels = ["cv"]\n')
     assert main(["sweep", str(sweep_file), "--dry-run", "--no-progress"]) == 0
     assert "1. cv on sim-us101, seed 0" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("line, says", [
+    ('models = ["cv", "cv"]', "models cv,cv: cv is named twice"),
+    ('models = ["cv"]\ndatasets = "ngsim,ngsim"', "datasets ngsim,ngsim: ngsim is named twice"),
+])
+def test_a_name_given_twice_in_a_grid_is_refused_as_bench_run_refuses_it(line, says, tmp_path, capsys, monkeypatch):
+    assert_sweep_file_refused(f"[[grid]]\n{line}\n", says, tmp_path, capsys, monkeypatch)
