@@ -527,7 +527,7 @@ CACHE_COMMANDS = {"run", "sweep", "reproduce", "analyze", "data"}   # those that
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if args.cmd in CACHE_COMMANDS:
+        if args.cmd in CACHE_COMMANDS and not getattr(args, "cache_dir", None):   # a sweep's --cache-dir: its own check
             from benchmark.cache import check_cache_root
             check_cache_root()
         args.func(args)

@@ -445,3 +445,15 @@ def test_a_sweep_file_may_hold_ray_settings_for_its_ray_runs(tmp_path, capsys, m
 ])
 def test_a_name_given_twice_in_a_grid_is_refused_as_bench_run_refuses_it(line, says, tmp_path, capsys, monkeypatch):
     assert_sweep_file_refused(f"[[grid]]\n{line}\n", says, tmp_path, capsys, monkeypatch)
+
+
+def test_a_sweeps_cache_dir_stands_in_for_an_unusable_bench_cache(tmp_path, capsys, monkeypatch):
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("x")
+    monkeypatch.setenv("BENCH_CACHE", str(a_file))
+    sweep_file = tmp_path / "sweep.toml"
+    sweep_file.write_text(f'out = "{tmp_path / "out"}"\n[[grid]]\nmodels = ["cv"]\n')
+    assert main(["sweep", str(sweep_file), "--dry-run", "--no-progress"]) == 2
+    assert "(set by BENCH_CACHE)" in capsys.readouterr().err
+    assert main(["sweep", str(sweep_file), "--dry-run", "--no-progress", "--cache-dir", str(tmp_path / "c")]) == 0
+    assert "1. cv on sim-us101, seed 0" in capsys.readouterr().out
