@@ -27,9 +27,11 @@ def parse_sets(pairs) -> dict:
 
 
 def no_results(runs) -> BenchError:
-    """The error of a command that reads stored results from a directory holding none."""
-    if Path(runs).exists() and not Path(runs).is_dir():
-        return BenchError(f"{runs}: not a directory (expected stored results from `bench run`)")
+    """The error of a command that reads stored results from a directory holding none (raised at
+    once, by `require_runs_dir`, when `runs` is missing or is a file)."""
+    from benchmark.results import require_runs_dir
+
+    require_runs_dir(runs)
     return BenchError(f"{runs}: no result files (*.json written by `bench run`)")
 
 
