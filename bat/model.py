@@ -428,6 +428,11 @@ def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor
     2 sigmoid(2x) - 1, one sigmoid over all four gates (the cell gate's weight rows doubled once)
     stands for torch's three sigmoids and a tanh, and a sigmoid for the cell's tanh: torch's CPU tanh
     costs about three sigmoids. Used where no gradient is taken.
+
+    Every step works in the same four buffers (gates, cell, the cell's tanh, the output), so a step
+    allocates nothing and the hidden states are not copied into the output at the end. The sigmoids
+    run on whole contiguous buffers only: on a strided view torch's CPU sigmoid can take its scalar
+    path, whose last bit differs from the vectorised one.
     """
     if (lstm.num_layers != 1 or lstm.bidirectional or lstm.proj_size or not lstm.batch_first
             or not lstm.bias):
@@ -437,16 +442,18 @@ def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor
     doubled[2 * size:3 * size] = 2.0                     # torch's gate order: input, forget, cell, output
     projected = torch.addmm(lstm.bias_ih_l0 + lstm.bias_hh_l0, step_input, lstm.weight_ih_l0.t()).mul_(doubled)
     recurrent = (lstm.weight_hh_l0 * doubled[:, None]).t()
+    hidden = step_input.new_empty(len(step_input), steps, size)
     gates = projected.sigmoid()
-    hidden, cell = [], None
+    in_gate, forget_gate, cell_gate, out_gate = gates.unsafe_chunk(4, 1)
+    cell, tanh_cell = None, step_input.new_empty(len(step_input), size)
     for step in range(steps):
         if step:
-            gates = torch.addmm(projected, hidden[-1], recurrent).sigmoid_()
-        in_gate, forget_gate, cell_gate, out_gate = gates.unsafe_chunk(4, 1)
-        cell_input = in_gate * cell_gate.mul(2.0).sub_(1.0)                          # i tanh(g)
-        cell = cell_input if cell is None else (forget_gate * cell).add_(cell_input)
-        hidden.append(out_gate * cell.mul(2.0).sigmoid_().mul_(2.0).sub_(1.0))     # o tanh(c)
-    return torch.stack(hidden, 1)
+            torch.addmm(projected, hidden[:, step - 1], recurrent, out=gates).sigmoid_()
+        cell_input = in_gate.mul_(cell_gate.mul_(2.0).sub_(1.0))                    # i tanh(g)
+        cell = cell_input.clone() if cell is None else cell.mul_(forget_gate).add_(cell_input)
+        torch.mul(cell, 2.0, out=tanh_cell).sigmoid_().mul_(2.0).sub_(1.0)
+        torch.mul(out_gate, tanh_cell, out=hidden[:, step])                           # o tanh(c)
+    return hidden
 
 
 def cartesian_gaussian(raw: Tensor, unit: float) -> tuple[Tensor, Tensor, Tensor]:

@@ -292,6 +292,47 @@ def test_constant_input_lstm_is_the_lstm_fed_its_input_at_every_step():
         constant_input_lstm(torch.nn.LSTM(24, 16, bias=False, batch_first=True), step_input, 3)
 
 
+def allocating_recurrence(lstm, step_input, steps):
+    """The decoder recurrence as the committed results were scored with it (commit 45e79d3): the
+    same operations, each step allocating its gates, cell and hidden state, stacked at the end."""
+    size = lstm.hidden_size
+    doubled = torch.ones(4 * size)
+    doubled[2 * size:3 * size] = 2.0
+    projected = torch.addmm(lstm.bias_ih_l0 + lstm.bias_hh_l0, step_input, lstm.weight_ih_l0.t()).mul_(doubled)
+    recurrent = (lstm.weight_hh_l0 * doubled[:, None]).t()
+    gates = projected.sigmoid()
+    hidden, cell = [], None
+    for step in range(steps):
+        if step:
+            gates = torch.addmm(projected, hidden[-1], recurrent).sigmoid_()
+        in_gate, forget_gate, cell_gate, out_gate = gates.unsafe_chunk(4, 1)
+        cell_input = in_gate * cell_gate.mul(2.0).sub_(1.0)
+        cell = cell_input if cell is None else (forget_gate * cell).add_(cell_input)
+        hidden.append(out_gate * cell.mul(2.0).sigmoid_().mul_(2.0).sub_(1.0))
+    return torch.stack(hidden, 1)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize(("rows", "width", "size"), [(768, 128, 128), (40, 24, 16), (12, 5, 8), (50, 7, 20),
+                                                      (7, 2, 3), (129, 17, 33)])
+def test_constant_input_lstm_in_place_is_the_allocating_form_bit_for_bit(rows, width, size, threads):
+    """Working in reused buffers changes no bit of the forecast the committed results were scored
+    with, at the paper's decoder size (768 rows = 128 samples x 6 modes) and at sizes whose rows are
+    not a whole number of vector lanes (where a sigmoid on a strided view would round differently)."""
+    torch.manual_seed(rows + size)
+    lstm = torch.nn.LSTM(width, size, batch_first=True)
+    step_input = torch.randn(rows, width)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with torch.no_grad():
+            got, expected = constant_input_lstm(lstm, step_input, 25), allocating_recurrence(lstm, step_input, 25)
+    finally:
+        torch.set_num_threads(before)
+    assert got.shape == (rows, 25, size) and got.is_contiguous()
+    assert torch.equal(got, expected)
+
+
 @pytest.mark.parametrize("cls", [BAT, BATCartesian])
 def test_prediction_without_gradients_is_the_gradient_paths_forecast(cls):
     """Eval mode with and without autograd decodes the same six modes; only the no-gradient path takes
