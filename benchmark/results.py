@@ -229,9 +229,28 @@ def provenance() -> dict:
         except metadata.PackageNotFoundError:
             versions[pkg] = None
     out = {"versions": versions, "python": sys.version.split()[0], "platform": platform.platform(),
-           "git_commit": git_commit(), "git_dirty": git_state()[1]}
+           "cpu": cpu_model(), "git_commit": git_commit(), "git_dirty": git_state()[1]}
     if "torch" in sys.modules:
         # a torch training is reproducible bit for bit at the same intra-op thread count only
-        # (another count changes the order of the reductions, hence the trained network)
-        out["torch_threads"] = sys.modules["torch"].get_num_threads()
+        # (another count changes the order of the reductions, hence the trained network), and on
+        # processors that get the same kernels: torch picks its CPU kernels by instruction set, its
+        # BLAS and oneDNN by the processor as well (a converge CS-LSTM retrained on an AMD EPYC read
+        # 99.68 at its first check where the machine that trained it, and another, read 100.57)
+        torch = sys.modules["torch"]
+        out["torch_threads"] = torch.get_num_threads()
+        out["torch_cpu_capability"] = torch.backends.cpu.get_cpu_capability()
     return out
+
+
+def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str | None:
+    """The processor's model name: the first 'model name' of `cpuinfo` (Linux), else
+    `platform.processor()`; None when neither names it."""
+    try:
+        with open(cpuinfo, encoding="utf-8", errors="replace") as lines:
+            for line in lines:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and value.strip():
+                    return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or None

@@ -1,4 +1,9 @@
-"""Provenance: the commit recorded in a result is that of the code the process loaded, read once."""
+"""Provenance: the commit recorded in a result is that of the code the process loaded, read once;
+the processor and torch's kernel set, which decide whether a training repeats bit for bit."""
+
+import platform
+
+import torch
 
 from benchmark import results
 
@@ -22,3 +27,26 @@ def test_git_state_is_read_once_per_process(monkeypatch):
         assert results.git_state() == (None, None)
     finally:
         results.git_state.cache_clear()
+
+
+def test_cpu_model_is_the_first_model_name_of_cpuinfo(tmp_path):
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 9R14\n\n"
+                       "processor\t: 1\nmodel name\t: AMD EPYC 9R14\n")
+    assert results.cpu_model(str(cpuinfo)) == "AMD EPYC 9R14"
+
+
+def test_cpu_model_falls_back_to_platform_when_cpuinfo_names_none(tmp_path, monkeypatch):
+    monkeypatch.setattr(platform, "processor", lambda: "arm")
+    (tmp_path / "blank").write_text("processor\t: 0\nmodel name\t:   \n")
+    assert results.cpu_model(str(tmp_path / "blank")) == "arm"
+    assert results.cpu_model(str(tmp_path / "missing")) == "arm"
+    monkeypatch.setattr(platform, "processor", lambda: "")
+    assert results.cpu_model(str(tmp_path / "missing")) is None
+
+
+def test_provenance_names_the_processor_and_torch_kernel_set():
+    out = results.provenance()
+    assert out["cpu"] == results.cpu_model()
+    assert out["torch_threads"] == torch.get_num_threads()
+    assert out["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
