@@ -6,9 +6,15 @@ that are cheap to recompute (cv, the IMM-KF, idm and newell on datasets read fro
 and compared number by number; the others are listed as not checked, with the reason.
 BENCH_REPRODUCE=1 also recomputes those whose committed run took longer than CHEAP_SECONDS (the
 CommonRoad IMM-KF fit: 30 s on an idle 2-core machine, minutes on a shared one).
+
+On the processor a result records (its provenance's `cpu` and `torch_cpu_capability`) the numbers must
+be equal; on another, or for a result that records none, equal to within PROCESSOR_ROUNDING: numpy
+picks its SIMD kernels by processor, and the IDM fit on CommonRoad moves by one unit in the stored
+sixth decimal between an AMD EPYC (AVX-512) and the machine that made it.
 """
 
 import json
+import math
 import os
 import subprocess
 from pathlib import Path
@@ -24,6 +30,7 @@ RUNS = ROOT / "leaderboards" / "runs"
 CHEAP_MODELS = ("cv", "immkf", "idm", "newell")
 CHEAP_SECONDS = 10          # committed train + eval time up to which a result is recomputed by default
 COMPARED = ("n", "rmse_m", "nll", "min_ade_m", "min_fde_m")
+PROCESSOR_ROUNDING = dict(rel_tol=1e-6, abs_tol=2e-6)   # a few units of the sixth stored decimal
 
 
 def committed():
@@ -93,6 +100,37 @@ def rerun(result, tmp_root: Path) -> dict:
     return _RERUNS[key][result["model"]]
 
 
+def same_processor(committed_result: dict, fresh: dict) -> bool:
+    """Whether both results record the same processor and torch kernel set (False if either records none)."""
+    keys = ("cpu", "torch_cpu_capability")
+    ours, theirs = committed_result.get("provenance", {}), fresh.get("provenance", {})
+    return all(ours.get(k) is not None and ours.get(k) == theirs.get(k) for k in keys)
+
+
+def equal(a, b) -> bool:
+    return a == b
+
+
+def equal_to_processor_rounding(a, b) -> bool:
+    """a == b, numbers within PROCESSOR_ROUNDING; lists elementwise, None only equal to None."""
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(map(equal_to_processor_rounding, a, b))
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return math.isclose(a, b, **PROCESSOR_ROUNDING)
+    return a == b
+
+
+def test_processor_rounding_is_a_few_units_of_the_sixth_decimal():
+    assert equal_to_processor_rounding([6.27976, 0.865453, None], [6.279759, 0.865453, None])
+    assert not equal_to_processor_rounding([6.27976], [6.27970])
+    assert not equal_to_processor_rounding([0.5, None], [0.5, 0.1])
+    assert not equal_to_processor_rounding([1.0, 2.0], [1.0])
+    amd = {"provenance": {"cpu": "AMD EPYC", "torch_cpu_capability": "AVX512"}}
+    assert same_processor(amd, amd)
+    assert not same_processor({"provenance": {}}, amd) and not same_processor({}, amd)
+    assert not same_processor({"provenance": {"cpu": "AMD EPYC", "torch_cpu_capability": "AVX2"}}, amd)
+
+
 @pytest.mark.skipif(not committed(), reason="no committed results")
 @pytest.mark.parametrize("path", committed(), ids=lambda p: p.stem)
 def test_committed_result_is_what_the_current_code_produces(path, tmp_path_factory):
@@ -101,10 +139,11 @@ def test_committed_result_is_what_the_current_code_produces(path, tmp_path_facto
     if reason:
         pytest.skip(f"not checked: {reason}")
     fresh = rerun(result, tmp_path_factory.getbasetemp())
+    same = equal if same_processor(result, fresh) else equal_to_processor_rounding
     differences = [f"{split}.{field}: committed {result['splits'][split].get(field)}, "
                    f"now {fresh['splits'][split].get(field)}"
                    for split in fresh["splits"] for field in COMPARED
-                   if result["splits"][split].get(field) != fresh["splits"][split].get(field)]
+                   if not same(result["splits"][split].get(field), fresh["splits"][split].get(field))]
     if not differences:
         return
     if result.get("config_key") == fresh["config_key"]:
