@@ -644,7 +644,8 @@ def prepare_indexes(plans: list[Plan], out, n_boot: int, progress: bool = True):
 
 class Progress:
     """The sweep's one-line progress. `estimates`: cell key -> its dry-run estimate in seconds (None:
-    unknown); the executor calls `begin(key)` when a worker takes a cell and `end(key)` when it returns."""
+    unknown); the executor calls `begin(key)` when a worker takes a cell and `end(key, seconds)` when
+    it returns (`seconds` only when it finished)."""
 
     def __init__(self, total: int, workers: int, estimates: dict):
         self.total, self.workers = total, workers
@@ -652,25 +653,35 @@ class Progress:
         self.began: dict = {}                 # key -> perf_counter() when its worker took it
         self.done, self.failed, self.stopped, self.start, self.durations = 0, 0, 0, time.perf_counter(), []
         self.started: int | None = None       # cells handed to a worker, where the executor counts them
+        self.paced_seconds = self.paced_estimates = 0.0   # finished cells that had an estimate
 
     def begin(self, key) -> None:
         self.began[key] = time.perf_counter()
         self.started = (self.started or 0) + 1
 
-    def end(self, key) -> None:
-        self.pending.pop(key, None)
+    def end(self, key, seconds: float | None = None) -> None:
+        estimate = self.pending.pop(key, None)
         self.began.pop(key, None)
+        if seconds is not None and estimate:
+            self.paced_seconds += seconds
+            self.paced_estimates += estimate
+
+    def pace(self) -> float:
+        """How long the finished cells took over what their estimates said (1 before any has finished):
+        the estimates come from earlier runs, often on a machine loaded or idle in another way."""
+        return self.paced_seconds / self.paced_estimates if self.paced_estimates else 1.0
 
     def remaining_s(self) -> float | None:
-        """Wall seconds left: every unfinished cell's estimate (where it has none, the mean time of
-        the cells finished so far), less what a running cell has already run, laid out on the
-        workers as `wall_seconds` does; None while some cell has no estimate and none has finished."""
+        """Wall seconds left: every unfinished cell's estimate times the pace so far (where it has no
+        estimate, the mean time of the cells finished so far), less what a running cell has already
+        run, laid out on the workers as `wall_seconds` does; None while some cell has no estimate and
+        none has finished."""
         left = self.total - (self.done + self.failed + self.stopped)
         fallback = sum(self.durations) / len(self.durations) if self.durations else None
-        now = time.perf_counter()
+        pace, now = self.pace(), time.perf_counter()
         running, waiting = [], []
         for key, estimate in self.pending.items():
-            estimate = fallback if estimate is None else estimate
+            estimate = fallback if estimate is None else estimate * pace
             if estimate is None:
                 return None
             if key in self.began:
@@ -838,7 +849,8 @@ def _outcome(future) -> dict:
 
 
 def _record(track: Progress, p: Plan, outcome: dict, log: Path) -> dict:
-    track.end(id(p))
+    finished = outcome["status"] not in ("failed", "interrupted")
+    track.end(id(p), outcome.get("seconds") if finished else None)
     if outcome["status"] == "failed":
         track.failed += 1
         what = f"FAILED {p.cell.label()}: {outcome['error']}"

@@ -128,9 +128,10 @@ def test_a_cell_running_elsewhere_is_named_with_its_last_checkpoint():
 
 def test_progress_left_counts_each_cells_estimate_and_what_the_running_ones_have_run(monkeypatch):
     """Worked by hand: two workers, cells A (estimate 100 s), B (3,000 s), C (unknown), D (50 s).
-    At t = 0 A and B start; at t = 40, A finishes after 40 s and C starts (C's estimate: the mean
-    finished time, 40 s): left B 3,000 - 40 = 2,960, C 40, D 50 -> workers free at 2,960 and 90:
-    2,960 s. Before anything has finished, an unknown estimate makes the time left unknown."""
+    At t = 0 A and B start; at t = 40, A finishes after 40 s, so the pace is 40 / 100 = 0.4, and C
+    starts (C's estimate: the mean finished time, 40 s, a measured time, not paced): left B
+    0.4 x 3,000 - 40 = 1,160, C 40, D 0.4 x 50 = 20 -> workers free at 1,160 and 40 + 20 = 60:
+    1,160 s. Before anything has finished, an unknown estimate makes the time left unknown."""
     from benchmark import sweep as sweep_module
     from benchmark.sweep import Progress
 
@@ -141,13 +142,46 @@ def test_progress_left_counts_each_cells_estimate_and_what_the_running_ones_have
     track.begin("B")
     assert track.remaining_s() is None
     clock[0] = 40.0
-    track.end("A")
+    track.end("A", 40.0)
     track.done, track.durations = 1, [40.0]
     track.begin("C")
-    assert track.remaining_s() == 2960.0
-    assert "1 done, 2 running, 0 failed, 1 waiting] 40s elapsed, ~49m20s left" in track.line("x")
+    assert track.pace() == 0.4
+    assert track.remaining_s() == 1160.0
+    assert "1 done, 2 running, 0 failed, 1 waiting] 40s elapsed, ~19m20s left" in track.line("x")
     clock[0] = 4000.0                           # B overran its estimate: it counts as about to finish
-    assert track.remaining_s() == 50.0
+    assert track.remaining_s() == 20.0
+
+
+def test_progress_paces_the_rest_by_the_finished_cells(monkeypatch):
+    """Two cells estimated at 1 h 04 min (3,840 s, from runs on a loaded machine) start together and
+    run in 28 min 37 s (1,717 s) on an idle one: when the first finishes, the other's time left is
+    1,717 / 3,840 x 3,840 - 1,717 = 0, not the 35 min an unpaced estimate would still count. A cell
+    that was stopped or failed sets no pace."""
+    from benchmark import sweep as sweep_module
+    from benchmark.sweep import Progress
+
+    clock = [0.0]
+    monkeypatch.setattr(sweep_module.time, "perf_counter", lambda: clock[0])
+    track = Progress(2, 2, {"seed1": 3840.0, "seed2": 3840.0})
+    track.begin("seed1")
+    track.begin("seed2")
+    clock[0] = 1717.0
+    track.end("seed1", 1717.0)
+    track.done, track.durations = 1, [1717.0]
+    assert track.pace() == 1717.0 / 3840.0
+    assert track.remaining_s() == 0.0
+    assert "1 done, 1 running, 0 failed, 0 waiting] 28m37s elapsed, ~0s left" in track.line("x")
+
+    clock[0] = 0.0
+    stopped = Progress(2, 2, {"seed1": 3840.0, "seed2": 3840.0})
+    stopped.begin("seed1")
+    stopped.begin("seed2")
+    clock[0] = 1717.0
+    stopped.end("seed1", None)
+    stopped.stopped = 1
+    assert stopped.pace() == 1.0
+    assert stopped.remaining_s() == 3840.0 - 1717.0
+
 
 
 def test_progress_of_cells_without_estimates_uses_the_finished_cells_mean(monkeypatch):
