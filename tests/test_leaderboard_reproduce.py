@@ -15,6 +15,7 @@ sixth decimal between an AMD EPYC (AVX-512) and the machine that made it.
 
 import json
 import math
+import operator
 import os
 import subprocess
 from pathlib import Path
@@ -107,10 +108,6 @@ def same_processor(committed_result: dict, fresh: dict) -> bool:
     return all(ours.get(k) is not None and ours.get(k) == theirs.get(k) for k in keys)
 
 
-def equal(a, b) -> bool:
-    return a == b
-
-
 def equal_to_processor_rounding(a, b) -> bool:
     """a == b, numbers within PROCESSOR_ROUNDING; lists elementwise, None only equal to None."""
     if isinstance(a, list) and isinstance(b, list):
@@ -139,7 +136,7 @@ def test_committed_result_is_what_the_current_code_produces(path, tmp_path_facto
     if reason:
         pytest.skip(f"not checked: {reason}")
     fresh = rerun(result, tmp_path_factory.getbasetemp())
-    same = equal if same_processor(result, fresh) else equal_to_processor_rounding
+    same = operator.eq if same_processor(result, fresh) else equal_to_processor_rounding
     differences = [f"{split}.{field}: committed {result['splits'][split].get(field)}, "
                    f"now {fresh['splits'][split].get(field)}"
                    for split in fresh["splits"] for field in COMPARED
