@@ -101,7 +101,8 @@ from benchmark.training import NetOutput, TensorBatch
 # Changes of float32 rounding alone in predictions do not bump it: the no-gradient decoder recurrence,
 # `constant_input_lstm`, moved the point forecasts of 580,253 test samples by at most 4.6e-5 m (converge
 # BAT seed 2, first form) and 3.1e-5 m (converge ablations C and D, current form), and the rescored
-# tables render identically.
+# tables render identically. Its recurrent products in oneDNN (`gate_product`) left the 580,253 test
+# forecasts of converge BAT seed 0 trained on an AMD EPYC unchanged bit for bit there.
 NETWORK_VERSION = "3"
 NUM_BEHAVIOUR_FEATURES = 9      # degree, closeness, eigenvector, BLE x3, BIE x3 (bat.graph)
 NUM_MEASURES = len(graph.MEASURES)
@@ -429,10 +430,10 @@ def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor
     stands for torch's three sigmoids and a tanh, and a sigmoid for the cell's tanh: torch's CPU tanh
     costs about three sigmoids. Used where no gradient is taken.
 
-    Every step works in the same four buffers (gates, cell, the cell's tanh, the output), so a step
-    allocates nothing and the hidden states are not copied into the output at the end. The sigmoids
-    run on whole contiguous buffers only: on a strided view torch's CPU sigmoid can take its scalar
-    path, whose last bit differs from the vectorised one.
+    The steps share their cell, the cell's tanh and the output buffers, so the hidden states are not
+    copied into the output at the end. The sigmoids run on whole contiguous buffers only: on a
+    strided view torch's CPU sigmoid can take its scalar path, whose last bit differs from the
+    vectorised one. The recurrent products go to oneDNN where it runs (`gate_product`).
     """
     if (lstm.num_layers != 1 or lstm.bidirectional or lstm.proj_size or not lstm.batch_first
             or not lstm.bias):
@@ -441,19 +442,40 @@ def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor
     doubled = torch.ones(4 * size, dtype=step_input.dtype, device=step_input.device)
     doubled[2 * size:3 * size] = 2.0                     # torch's gate order: input, forget, cell, output
     projected = torch.addmm(lstm.bias_ih_l0 + lstm.bias_hh_l0, step_input, lstm.weight_ih_l0.t()).mul_(doubled)
-    recurrent = (lstm.weight_hh_l0 * doubled[:, None]).t()
+    recurrent = lstm.weight_hh_l0 * doubled[:, None]                                   # (4 hidden, hidden)
+    onednn = onednn_products(step_input)
     hidden = step_input.new_empty(len(step_input), steps, size)
     gates = projected.sigmoid()
-    in_gate, forget_gate, cell_gate, out_gate = gates.unsafe_chunk(4, 1)
     cell, tanh_cell = None, step_input.new_empty(len(step_input), size)
     for step in range(steps):
         if step:
-            torch.addmm(projected, hidden[:, step - 1], recurrent, out=gates).sigmoid_()
+            gates = gate_product(hidden[:, step - 1], projected, recurrent, gates, onednn).sigmoid_()
+        in_gate, forget_gate, cell_gate, out_gate = gates.unsafe_chunk(4, 1)
         cell_input = in_gate.mul_(cell_gate.mul_(2.0).sub_(1.0))                    # i tanh(g)
         cell = cell_input.clone() if cell is None else cell.mul_(forget_gate).add_(cell_input)
         torch.mul(cell, 2.0, out=tanh_cell).sigmoid_().mul_(2.0).sub_(1.0)
         torch.mul(out_gate, tanh_cell, out=hidden[:, step])                           # o tanh(c)
     return hidden
+
+
+def onednn_products(x: Tensor) -> bool:
+    """Whether `gate_product` takes oneDNN's matrix product for tensors like `x`: float32 on a CPU
+    whose torch has oneDNN enabled (`torch.backends.mkldnn.flags(enabled=False)` turns it off)."""
+    return (x.device.type == "cpu" and x.dtype == torch.float32 and torch.backends.mkldnn.is_available()
+            and torch.backends.mkldnn.enabled and hasattr(torch.ops.mkldnn, "_linear_pointwise"))
+
+
+def gate_product(previous: Tensor, projected: Tensor, weight: Tensor, gates: Tensor, onednn: bool) -> Tensor:
+    """projected + previous weight^T (S, 4H), from previous (S, H), projected (S, 4H), weight (4H, H).
+
+    torch's dense CPU product is MKL's, whose kernels on processors other than Intel's run at half
+    oneDNN's rate on the decoder's shape (AMD EPYC, 768 x 128 by 128 x 512: 111 against 242
+    GFLOP/s on one core); the same sum, to float32 rounding. With `onednn` the product is oneDNN's,
+    in a new tensor (torch's operator for it has no output argument), else torch.addmm's in `gates`.
+    """
+    if onednn:
+        return torch.ops.mkldnn._linear_pointwise.binary(previous, projected, weight, None, "add")
+    return torch.addmm(projected, previous, weight.t(), out=gates)
 
 
 def cartesian_gaussian(raw: Tensor, unit: float) -> tuple[Tensor, Tensor, Tensor]:

@@ -113,12 +113,14 @@ def _timed_passes(model: TorchPredictor, batches: list) -> tuple:
 def prediction_flops(model: TorchPredictor, batch) -> float:
     """Floating-point operations per sample of `model`'s network forward in prediction (eval mode,
     no gradient) on the numpy `batch`: 2 m n k per matrix product (torch's FlopCounterMode, which
-    counts matrix products and convolutions, not elementwise work), plus 2 T N 4H (I + H) per
-    recurrent `nn.LSTM` call that the counter did not see (torch's fused CPU LSTM is one opaque op).
-    A count of the arithmetic, independent of the machine: samples/s x this = FLOP/s achieved."""
+    counts matrix products and convolutions, not elementwise work, taught oneDNN's linear operator
+    too), plus 2 T N 4H (I + H) per recurrent `nn.LSTM` call that the counter did not see (torch's
+    fused CPU LSTM is one opaque op). A count of the arithmetic, independent of the machine:
+    samples/s x this = FLOP/s achieved."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    network, counter, lstm_flops, counted_before = model.network, FlopCounterMode(display=False), [], {}
+    network, lstm_flops, counted_before = model.network, [], {}
+    counter = FlopCounterMode(display=False, custom_mapping=onednn_linear_flops())
 
     def before(module, args):
         counted_before[module] = counter.get_total_flops()
@@ -143,6 +145,18 @@ def prediction_flops(model: TorchPredictor, batch) -> float:
             h.remove()
         network.train(was_training)
     return (counter.get_total_flops() + sum(lstm_flops)) / len(batch)
+
+
+def onednn_linear_flops() -> dict:
+    """FlopCounterMode's mapping for `torch.ops.mkldnn._linear_pointwise` (x (..., K) times a weight
+    (N, K), plus a bias, an activation or an added tensor): 2 K per output element; {} without it."""
+    if not hasattr(torch.ops.mkldnn, "_linear_pointwise"):
+        return {}
+
+    def flops(x_shape, *args, out_shape=None, **kwargs) -> int:
+        return 2 * math.prod(out_shape) * x_shape[-1]
+
+    return {torch.ops.mkldnn._linear_pointwise: flops}
 
 
 def synchronise(device: torch.device) -> None:

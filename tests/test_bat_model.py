@@ -7,6 +7,7 @@ scipy for the bivariate Gaussian, hand arithmetic for the mixture weights.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -15,7 +16,7 @@ import torch
 from scipy.stats import multivariate_normal
 
 from bat import graph
-from bat.model import BATNetwork, constant_input_lstm, to_polar
+from bat.model import BATNetwork, constant_input_lstm, onednn_products, to_polar
 from bat.predictor import BAT, VARIANTS, BATCartesian, BATNoBehaviour, BATNoInteraction, BATNoPriority
 from benchmark.contracts import ArraySampleSet, FitContext
 from benchmark.errors import BenchError
@@ -318,19 +319,50 @@ def allocating_recurrence(lstm, step_input, steps):
 def test_constant_input_lstm_in_place_is_the_allocating_form_bit_for_bit(rows, width, size, threads):
     """Working in reused buffers changes no bit of the forecast the committed results were scored
     with, at the paper's decoder size (768 rows = 128 samples x 6 modes) and at sizes whose rows are
-    not a whole number of vector lanes (where a sigmoid on a strided view would round differently)."""
+    not a whole number of vector lanes (where a sigmoid on a strided view would round differently).
+    Both take torch.addmm's products here (oneDNN off)."""
     torch.manual_seed(rows + size)
     lstm = torch.nn.LSTM(width, size, batch_first=True)
     step_input = torch.randn(rows, width)
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        with torch.no_grad():
-            got, expected = constant_input_lstm(lstm, step_input, 25), allocating_recurrence(lstm, step_input, 25)
-    finally:
-        torch.set_num_threads(before)
+    with torch.no_grad(), torch_threads(threads), torch.backends.mkldnn.flags(enabled=False):
+        assert not onednn_products(step_input)
+        got, expected = constant_input_lstm(lstm, step_input, 25), allocating_recurrence(lstm, step_input, 25)
     assert got.shape == (rows, 25, size) and got.is_contiguous()
     assert torch.equal(got, expected)
+
+
+@pytest.mark.skipif(not onednn_products(torch.zeros(1)), reason="this torch has no oneDNN CPU products")
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize(("rows", "width", "size"), [(768, 128, 128), (6, 128, 128), (12, 5, 8), (129, 17, 33)])
+def test_constant_input_lstm_in_onednn_is_the_addmm_form_to_rounding(rows, width, size, threads):
+    """The recurrent products in oneDNN give the recurrence with torch.addmm's products to float32
+    rounding (same sums, another kernel's order of summation)."""
+    torch.manual_seed(rows + size)
+    lstm = torch.nn.LSTM(width, size, batch_first=True)
+    step_input = torch.randn(rows, width)
+    with torch.no_grad(), torch_threads(threads):
+        got = constant_input_lstm(lstm, step_input, 25)
+        with torch.backends.mkldnn.flags(enabled=False):
+            expected = constant_input_lstm(lstm, step_input, 25)
+    assert got.shape == (rows, 25, size) and got.is_contiguous()
+    torch.testing.assert_close(got, expected, rtol=0, atol=1e-6)
+
+
+def test_onednn_products_only_for_float32_on_the_cpu_with_onednn_on():
+    with torch.backends.mkldnn.flags(enabled=False):
+        assert not onednn_products(torch.zeros(2, 3))
+    assert not onednn_products(torch.zeros(2, 3, dtype=torch.float64))
+    assert onednn_products(torch.zeros(2, 3)) == torch.backends.mkldnn.is_available()
+
+
+@contextlib.contextmanager
+def torch_threads(count: int):
+    before = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 @pytest.mark.parametrize("cls", [BAT, BATCartesian])

@@ -145,6 +145,23 @@ def test_prediction_flops_count_every_matrix_product_once(lstm_cls):
     assert model.network.training
 
 
+class OneDNNLinear(torch.nn.Linear):
+    """A linear layer whose product is oneDNN's operator (as BAT's decoder recurrence takes it)."""
+
+    def forward(self, x):
+        return torch.ops.mkldnn._linear_pointwise(x, self.weight, self.bias, "none", [], "")
+
+
+@pytest.mark.skipif(not hasattr(torch.ops.mkldnn, "_linear_pointwise"), reason="this torch has no oneDNN linear")
+def test_prediction_flops_count_onednn_linear_products():
+    protocol = Protocol()
+    model = HistoryLSTM(FitContext(protocol, progress=False))
+    model.network = model.build_network()
+    model.network.head = OneDNNLinear(4, 5 * protocol.fut_len)
+    expected = 2 * protocol.hist_len * 16 * 6 + 2 * 4 * 5 * protocol.fut_len
+    assert prediction_flops(model, synthetic_batch(6, protocol, 0)) == expected
+
+
 def test_interleaved_rates_take_the_models_passes_in_turns():
     protocol, calls = Protocol(), []
     runs = []
