@@ -16,7 +16,7 @@ import torch
 from scipy.stats import multivariate_normal
 
 from bat import graph
-from bat.model import BATNetwork, constant_input_lstm, onednn_products, to_polar
+from bat.model import BATConfig, BATNetwork, PriorityModule, constant_input_lstm, onednn_products, to_polar
 from bat.predictor import BAT, VARIANTS, BATCartesian, BATNoBehaviour, BATNoInteraction, BATNoPriority
 from benchmark.contracts import ArraySampleSet, FitContext
 from benchmark.errors import BenchError
@@ -184,6 +184,27 @@ def test_attention_sums_to_one_over_present_neighbours():
     assert np.all(attention[batch.nbr_mask] > 0)
     np.testing.assert_allclose(attention[1:].sum(1), 1.0, atol=1e-6)
     np.testing.assert_array_equal(attention[0], 0.0)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_priority_without_gradient_projects_the_present_neighbours_alone_to_the_same_values(threads):
+    """Without a gradient the attention projects only the present neighbours; its weights and pooled
+    features are those of the full products over every slot (the gradient path), also for a sample
+    without neighbours and one with all 39."""
+    torch.manual_seed(threads)
+    cfg = BATConfig(num_lat=3, num_lon=2, fut_len=25)
+    module = PriorityModule(cfg)
+    ego, neighbours = torch.randn(20, 64), torch.randn(20, 39, 64)
+    present = torch.rand(20, 39) < 0.3
+    present[0], present[1] = False, True
+    neighbours[~present] = 0.0           # as the interaction module leaves absent slots
+    with torch_threads(threads):
+        full_pooled, full_weights = module(ego, neighbours, present)
+        with torch.no_grad():
+            pooled, weights = module(ego, neighbours, present)
+    torch.testing.assert_close(weights, full_weights.detach(), rtol=0, atol=1e-6)
+    torch.testing.assert_close(pooled, full_pooled.detach(), rtol=0, atol=1e-6)
+    assert torch.equal(pooled[0], torch.zeros(cfg.priority_hidden)) and not weights[0].any()
 
 
 def test_samples_without_neighbours_keep_gradients_finite():
