@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -303,7 +304,7 @@ def test_constant_input_lstm_is_the_lstm_fed_its_input_at_every_step():
     with torch.no_grad():
         got = constant_input_lstm(lstm, step_input, 25)
         default, _ = lstm(step_input.unsqueeze(1).expand(40, 25, 24))
-        with torch.backends.mkldnn.flags(enabled=False):
+        with onednn_off():
             native, _ = lstm(step_input.unsqueeze(1).expand(40, 25, 24))
     assert got.shape == (40, 25, 16)
     torch.testing.assert_close(got, default, rtol=0, atol=1e-6)
@@ -345,7 +346,7 @@ def test_constant_input_lstm_in_place_is_the_allocating_form_bit_for_bit(rows, w
     torch.manual_seed(rows + size)
     lstm = torch.nn.LSTM(width, size, batch_first=True)
     step_input = torch.randn(rows, width)
-    with torch.no_grad(), torch_threads(threads), torch.backends.mkldnn.flags(enabled=False):
+    with torch.no_grad(), torch_threads(threads), onednn_off():
         assert not onednn_products(step_input)
         got, expected = constant_input_lstm(lstm, step_input, 25), allocating_recurrence(lstm, step_input, 25)
     assert got.shape == (rows, 25, size) and got.is_contiguous()
@@ -363,17 +364,27 @@ def test_constant_input_lstm_in_onednn_is_the_addmm_form_to_rounding(rows, width
     step_input = torch.randn(rows, width)
     with torch.no_grad(), torch_threads(threads):
         got = constant_input_lstm(lstm, step_input, 25)
-        with torch.backends.mkldnn.flags(enabled=False):
+        with onednn_off():
             expected = constant_input_lstm(lstm, step_input, 25)
     assert got.shape == (rows, 25, size) and got.is_contiguous()
     torch.testing.assert_close(got, expected, rtol=0, atol=1e-6)
 
 
 def test_onednn_products_only_for_float32_on_the_cpu_with_onednn_on():
-    with torch.backends.mkldnn.flags(enabled=False):
+    with onednn_off():
         assert not onednn_products(torch.zeros(2, 3))
     assert not onednn_products(torch.zeros(2, 3, dtype=torch.float64))
     assert onednn_products(torch.zeros(2, 3)) == torch.backends.mkldnn.is_available()
+
+
+@contextlib.contextmanager
+def onednn_off():
+    """torch's CPU kernels without oneDNN; `torch.backends.mkldnn.flags` sets oneDNN's TF32 switch
+    too, which warns on a torch without Intel GPU support."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "TF32 acceleration on top of oneDNN")
+        with torch.backends.mkldnn.flags(enabled=False):
+            yield
 
 
 @contextlib.contextmanager
