@@ -101,8 +101,9 @@ from benchmark.training import NetOutput, TensorBatch
 # Changes of float32 rounding alone in predictions do not bump it: the no-gradient decoder recurrence,
 # `constant_input_lstm`, moved the point forecasts of 580,253 test samples by at most 4.6e-5 m (converge
 # BAT seed 2, first form) and 3.1e-5 m (converge ablations C and D, current form), and the rescored
-# tables render identically. Its recurrent products in oneDNN (`gate_product`) left the 580,253 test
-# forecasts of converge BAT seed 0 trained on an AMD EPYC unchanged bit for bit there.
+# tables render identically. Its recurrent products in oneDNN (`gate_product`) and the attention's
+# present-only projections left the 580,253 test forecasts of the three converge BATs trained on an
+# AMD EPYC unchanged bit for bit there.
 NETWORK_VERSION = "3"
 NUM_BEHAVIOUR_FEATURES = 9      # degree, closeness, eigenvector, BLE x3, BIE x3 (bat.graph)
 NUM_MEASURES = len(graph.MEASURES)
@@ -486,9 +487,10 @@ def onednn_products(x: Tensor) -> bool:
 def gate_product(previous: Tensor, projected: Tensor, weight: Tensor, gates: Tensor, onednn: bool) -> Tensor:
     """projected + previous weight^T (S, 4H), from previous (S, H), projected (S, 4H), weight (4H, H).
 
-    torch's dense CPU product is MKL's, whose kernels on processors other than Intel's run at half
-    oneDNN's rate on the decoder's shape (AMD EPYC, 768 x 128 by 128 x 512: 111 against 242
-    GFLOP/s on one core); the same sum, to float32 rounding. With `onednn` the product is oneDNN's,
+    torch's dense CPU product is MKL's, whose kernels on processors other than Intel's run at about
+    half oneDNN's rate on the decoder's shape (an idle 2-core AMD EPYC, 768 x 128 by 128 x 512: 87
+    against 183 GFLOP/s with one thread, 159 against 286 with two); the same sum, to float32
+    rounding (bit for bit on that processor's BAT forecasts). With `onednn` the product is oneDNN's,
     in a new tensor (torch's operator for it has no output argument), else torch.addmm's in `gates`.
     """
     if onednn:
