@@ -347,28 +347,25 @@ class PriorityModule(nn.Module):
                                  nn.Linear(cfg.priority_hidden, cfg.priority_hidden))
 
     def forward(self, ego: Tensor, neighbours: Tensor, present: Tensor) -> tuple[Tensor, Tensor]:
-        if torch.is_grad_enabled():
-            keys, values = self.key(neighbours), self.value(neighbours)
-        else:
-            # most grid slots are empty, and their keys and values are never read: project only the
-            # present neighbours (the same rows of the same products); with a gradient the full
-            # products stay, whose weight gradients sum over every slot
-            keys, values = (self._of_present(layer, neighbours, present) for layer in (self.key, self.value))
+        keys = self._on_slots(self.key, neighbours, present)
         scores = (keys @ self.query(ego).unsqueeze(-1)).squeeze(-1)                   # (B, G)
         scores = scores / neighbours.shape[-1] ** 0.5
         # a row without any neighbour would be softmax(all -inf) = NaN: give it 0 scores, then
         # the multiplication by `present` leaves all-zero weights there
         scores = scores.masked_fill(~present, float("-inf")).where(present.any(1, keepdim=True), 0.0)
         weights = torch.softmax(scores, -1) * present
-        if torch.is_grad_enabled():
-            features = self.mlp(weights.unsqueeze(-1) * values)
-        else:
-            features = self._of_present(self.mlp, weights.unsqueeze(-1) * values, present)
+        values = self._on_slots(self.value, neighbours, present)
+        features = self._on_slots(self.mlp, weights.unsqueeze(-1) * values, present)
         return masked_max(features, present), weights
 
     @staticmethod
-    def _of_present(layer: nn.Module, slots: Tensor, present: Tensor) -> Tensor:
-        """`layer` applied to the present slots of (B, G, D) alone, zeros elsewhere (B, G, D')."""
+    def _on_slots(layer: nn.Module, slots: Tensor, present: Tensor) -> Tensor:
+        """`layer` over the neighbour slots (B, G, D) -> (B, G, D'). Most slots are empty and their
+        outputs are never read, so without a gradient only the present slots are computed (the same
+        rows of the same products, zeros elsewhere); with one every slot is, as the weight gradients
+        sum over all of them."""
+        if torch.is_grad_enabled():
+            return layer(slots)
         rows = layer(slots[present])
         out = rows.new_zeros(*present.shape, rows.shape[-1])
         out[present] = rows
