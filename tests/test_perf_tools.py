@@ -133,14 +133,19 @@ class HistoryLSTM(TorchPredictor):
         return {"lr": 1e-3, "batch_size": 8}
 
 
+def history_lstm_flops(protocol) -> int:
+    """`HistoryLSTMNet`'s operations per sample, by hand: the LSTM 2 x H steps x 4 gates x 4 hidden x
+    (2 inputs + 4 hidden), the head 2 x 4 x 5T."""
+    return 2 * protocol.hist_len * 16 * 6 + 2 * 4 * 5 * protocol.fut_len
+
+
 @pytest.mark.parametrize("lstm_cls", [torch.nn.LSTM, UnrolledLSTM])
 def test_prediction_flops_count_every_matrix_product_once(lstm_cls):
     protocol = Protocol()
     model = HistoryLSTM(FitContext(protocol, progress=False), lstm_cls)
     model.network = model.build_network()
     model.network.train()
-    # by hand: the LSTM 2 x H steps x 4 gates x 4 hidden x (2 inputs + 4 hidden), the head 2 x 4 x 5T
-    expected = 2 * protocol.hist_len * 16 * 6 + 2 * 4 * 5 * protocol.fut_len
+    expected = history_lstm_flops(protocol)
     assert prediction_flops(model, synthetic_batch(6, protocol, 0)) == expected
     assert model.network.training
 
@@ -158,7 +163,7 @@ def test_prediction_flops_count_onednn_linear_products():
     model = HistoryLSTM(FitContext(protocol, progress=False))
     model.network = model.build_network()
     model.network.head = OneDNNLinear(4, 5 * protocol.fut_len)
-    expected = 2 * protocol.hist_len * 16 * 6 + 2 * 4 * 5 * protocol.fut_len
+    expected = history_lstm_flops(protocol)
     assert prediction_flops(model, synthetic_batch(6, protocol, 0)) == expected
 
 
