@@ -109,6 +109,9 @@ NUM_BEHAVIOUR_FEATURES = 9      # degree, closeness, eigenvector, BLE x3, BIE x3
 NUM_MEASURES = len(graph.MEASURES)
 GRAPH_RULES = ("scene", "grid")
 OUTPUT_FRAMES = ("polar", "cartesian")
+# oneDNN's LSTM projects the input of every step at once: 16 steps x 4 x 64 floats = 16 KiB per
+# vehicle, 26 MB for a prediction batch's 1,600 vehicles. Slices of 512 keep that near the caches.
+INTERACTION_ROWS_PER_CALL = 512
 ROW_FEATURES = "bat.graph"      # name of the cached per-row scene measures in Batch.row_features
 AHEAD = math.pi / 2             # theta of "straight ahead" (reading 1): the polar means' origin
 ANGLE_SCALE = 0.1               # the decoder's angle output is in units of 0.1 rad (reading 1)
@@ -224,10 +227,33 @@ def with_ego_mask(nbr_mask: Tensor) -> Tensor:
     return torch.cat([torch.ones_like(nbr_mask[:, :1]), nbr_mask], 1)
 
 
-def last_hidden(lstm: nn.LSTM, seq: Tensor) -> Tensor:
-    """Final hidden state (S, hidden) of `lstm` over a batch-first sequence (S, H, in)."""
-    _, (h_n, _) = lstm(seq)
-    return h_n[-1]
+def mask_rows(mask: Tensor) -> Tensor:
+    """(P,) int64: the flat positions of the True entries of a (B, N) bool mask, row-major."""
+    return mask.flatten().nonzero().squeeze(1)
+
+
+def gather_rows(x: Tensor, rows: Tensor) -> Tensor:
+    """x (B, N, ...) at the flat positions `rows` (P,) -> (P, ...): x[mask] for rows = mask_rows(mask),
+    as one row copy (`index_select`) instead of boolean indexing's per-element gather."""
+    return x.flatten(0, 1).index_select(0, rows)
+
+
+def scatter_rows(values: Tensor, rows: Tensor, shape: tuple[int, int]) -> Tensor:
+    """(B, N, ...) zeros with values (P, ...) at the flat positions `rows`: the inverse of `gather_rows`."""
+    out = values.new_zeros(shape[0] * shape[1], *values.shape[1:])
+    return out.index_copy(0, rows, values).view(*shape, *values.shape[1:])
+
+
+def last_hidden(lstm: nn.LSTM, seq: Tensor, rows_per_call: int | None = None) -> Tensor:
+    """Final hidden state (S, hidden) of `lstm` over a batch-first sequence (S, H, in).
+
+    Without a gradient, sequences of more than `rows_per_call` rows go through in the fewest equal
+    slices of at most that many (rows are independent: the same states, bit for bit on the CPU).
+    """
+    if rows_per_call is None or len(seq) <= rows_per_call or torch.is_grad_enabled():
+        _, (h_n, _) = lstm(seq)
+        return h_n[-1]
+    return torch.cat([last_hidden(lstm, rows) for rows in seq.tensor_split(-(-len(seq) // rows_per_call))])
 
 
 class GraphFeatures(nn.Module):
@@ -258,7 +284,7 @@ class GraphFeatures(nn.Module):
         measures = self._scene_measures(inputs)
         if measures is None:
             return self._grid_features(inputs)[vehicles]
-        selected = measures[vehicles].unsqueeze(1)                                       # (V, 1, H, 3)
+        selected = gather_rows(measures, mask_rows(vehicles)).unsqueeze(1)               # (V, 1, H, 3)
         return window_features(selected, torch.ones_like(selected[:, :, 0, 0], dtype=torch.bool), self.dt)[:, 0]
 
     def _scene_measures(self, inputs: TensorBatch) -> Tensor | None:
@@ -322,14 +348,12 @@ class InteractionModule(nn.Module):
         self.lstm = nn.LSTM(width, cfg.interaction_hidden, batch_first=True)
 
     def forward(self, histories: Tensor, present: Tensor, behaviour: Tensor | None = None) -> Tensor:
-        B, N = present.shape
-        steps = self.encode_position(histories[present])                                 # (P, H, E)
+        rows = mask_rows(present)
+        steps = self.encode_position(gather_rows(histories, rows))                       # (P, H, E)
         if self.encode_behaviour is not None:
             steps = torch.cat([steps, self.encode_behaviour(behaviour)], -1)
-        encoded = last_hidden(self.lstm, steps)                                          # (P, hidden)
-        out = encoded.new_zeros(B, N, encoded.shape[-1])
-        out[present] = encoded
-        return out
+        encoded = last_hidden(self.lstm, steps, INTERACTION_ROWS_PER_CALL)               # (P, hidden)
+        return scatter_rows(encoded, rows, present.shape)
 
 
 class PriorityModule(nn.Module):
@@ -347,29 +371,28 @@ class PriorityModule(nn.Module):
                                  nn.Linear(cfg.priority_hidden, cfg.priority_hidden))
 
     def forward(self, ego: Tensor, neighbours: Tensor, present: Tensor) -> tuple[Tensor, Tensor]:
-        keys = self._on_slots(self.key, neighbours, present)
+        slots = None if torch.is_grad_enabled() else (mask_rows(present), present.shape)
+        keys = self._on_slots(self.key, neighbours, slots)
         scores = (keys @ self.query(ego).unsqueeze(-1)).squeeze(-1)                   # (B, G)
         scores = scores / neighbours.shape[-1] ** 0.5
         # a row without any neighbour would be softmax(all -inf) = NaN: give it 0 scores, then
         # the multiplication by `present` leaves all-zero weights there
         scores = scores.masked_fill(~present, float("-inf")).where(present.any(1, keepdim=True), 0.0)
         weights = torch.softmax(scores, -1) * present
-        values = self._on_slots(self.value, neighbours, present)
-        features = self._on_slots(self.mlp, weights.unsqueeze(-1) * values, present)
+        values = self._on_slots(self.value, neighbours, slots)
+        features = self._on_slots(self.mlp, weights.unsqueeze(-1) * values, slots)
         return masked_max(features, present), weights
 
     @staticmethod
-    def _on_slots(layer: nn.Module, slots: Tensor, present: Tensor) -> Tensor:
-        """`layer` over the neighbour slots (B, G, D) -> (B, G, D'). Most slots are empty and their
-        outputs are never read, so without a gradient only the present slots are computed (the same
-        rows of the same products, zeros elsewhere); with one every slot is, as the weight gradients
-        sum over all of them."""
-        if torch.is_grad_enabled():
-            return layer(slots)
-        rows = layer(slots[present])
-        out = rows.new_zeros(*present.shape, rows.shape[-1])
-        out[present] = rows
-        return out
+    def _on_slots(layer: nn.Module, x: Tensor, slots: tuple[Tensor, tuple[int, int]] | None) -> Tensor:
+        """`layer` over the neighbour slots x (B, G, D) -> (B, G, D'). Most slots are empty and their
+        outputs are never read, so without a gradient only the present slots are computed, `slots` =
+        (their `mask_rows`, (B, G)): the same rows of the same products, zeros elsewhere. With one
+        (`slots` None) every slot is, as the weight gradients sum over all of them."""
+        if slots is None:
+            return layer(x)
+        rows, shape = slots
+        return scatter_rows(layer(gather_rows(x, rows)), rows, shape)
 
 
 def masked_max(features: Tensor, present: Tensor) -> Tensor:
@@ -447,9 +470,13 @@ def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor
     costs about three sigmoids. Used where no gradient is taken.
 
     The steps share their cell, the cell's tanh and the output buffers, so the hidden states are not
-    copied into the output at the end. The sigmoids run on whole contiguous buffers only: on a
-    strided view torch's CPU sigmoid can take its scalar path, whose last bit differs from the
-    vectorised one. The recurrent products go to oneDNN where it runs (`gate_product`).
+    copied into the output at the end. The cell is carried doubled, 2c, so that its sigmoid is the
+    cell's tanh; the tanh 2 s - 1 of a sigmoid s and the update 2c f + 2 i tanh(g) are one `add` each
+    (alpha = 2). Doubling is exact in binary floating point, so these are the bits of the separate
+    operations (c f + i tanh(g), then 2c), in fewer passes over the rows. The sigmoids run on whole
+    contiguous buffers only: on a strided view torch's CPU sigmoid can take its scalar path, whose
+    last bit differs from the vectorised one. The recurrent products go to oneDNN where it runs
+    (`gate_product`).
     """
     if (lstm.num_layers != 1 or lstm.bidirectional or lstm.proj_size or not lstm.batch_first
             or not lstm.bias):
@@ -462,14 +489,18 @@ def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor
     onednn = onednn_products(step_input)
     hidden = step_input.new_empty(len(step_input), steps, size)
     gates = projected.sigmoid()
-    cell, tanh_cell = None, step_input.new_empty(len(step_input), size)
+    minus_one = step_input.new_full((), -1.0)
+    twice_cell, tanh_cell = None, step_input.new_empty(len(step_input), size)
     for step in range(steps):
         if step:
             gates = gate_product(hidden[:, step - 1], projected, recurrent, gates, onednn).sigmoid_()
         in_gate, forget_gate, cell_gate, out_gate = gates.unsafe_chunk(4, 1)
-        cell_input = in_gate.mul_(cell_gate.mul_(2.0).sub_(1.0))                    # i tanh(g)
-        cell = cell_input.clone() if cell is None else cell.mul_(forget_gate).add_(cell_input)
-        torch.mul(cell, 2.0, out=tanh_cell).sigmoid_().mul_(2.0).sub_(1.0)
+        cell_input = in_gate.mul_(torch.add(minus_one, cell_gate, alpha=2.0, out=cell_gate))  # i tanh(g)
+        if twice_cell is None:
+            twice_cell = cell_input.mul(2.0)
+        else:
+            twice_cell.mul_(forget_gate).add_(cell_input, alpha=2.0)
+        torch.add(minus_one, torch.sigmoid(twice_cell, out=tanh_cell), alpha=2.0, out=tanh_cell)
         torch.mul(out_gate, tanh_cell, out=hidden[:, step])                           # o tanh(c)
     return hidden
 

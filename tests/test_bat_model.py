@@ -17,7 +17,19 @@ import torch
 from scipy.stats import multivariate_normal
 
 from bat import graph
-from bat.model import BATConfig, BATNetwork, PriorityModule, constant_input_lstm, onednn_products, to_polar
+from bat import model as bat_model
+from bat.model import (
+    BATConfig,
+    BATNetwork,
+    PriorityModule,
+    constant_input_lstm,
+    gather_rows,
+    last_hidden,
+    mask_rows,
+    onednn_products,
+    scatter_rows,
+    to_polar,
+)
 from bat.predictor import BAT, VARIANTS, BATCartesian, BATNoBehaviour, BATNoInteraction, BATNoPriority
 from benchmark.contracts import ArraySampleSet, FitContext
 from benchmark.errors import BenchError
@@ -395,6 +407,63 @@ def torch_threads(count: int):
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def test_rows_are_gathered_and_scattered_as_boolean_indexing_does():
+    """mask_rows / gather_rows / scatter_rows are x[mask] and out[mask] = values, row-major."""
+    mask = torch.tensor([[True, False, True], [False, False, False], [False, True, True]])
+    x = torch.arange(9 * 4, dtype=torch.float32).reshape(3, 3, 2, 2)
+    rows = mask_rows(mask)
+    assert rows.tolist() == [0, 2, 7, 8]
+    assert torch.equal(gather_rows(x, rows), x[mask])
+    values = -torch.arange(4 * 5, dtype=torch.float32).reshape(4, 5) - 1
+    expected = torch.zeros(3, 3, 5)
+    expected[mask] = values
+    assert torch.equal(scatter_rows(values, rows, (3, 3)), expected)
+    assert gather_rows(x, mask_rows(torch.zeros(2, 3, dtype=torch.bool)[:, :2])).shape == (0, 2, 2)
+
+
+def lstm_calls(lstm):
+    """A list that records the batch size of every call of `lstm`, and the hook's handle."""
+    calls = []
+    return calls, lstm.register_forward_hook(lambda module, args, out: calls.append(len(args[0])))
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize(("rows", "per_call", "slices"), [(1000, 512, 2), (1025, 512, 3), (600, 100, 6), (5, 512, 1)])
+def test_last_hidden_in_slices_is_one_call_bit_for_bit(rows, per_call, slices, threads):
+    """Without a gradient a long batch goes through the LSTM in the fewest equal slices of at most
+    `per_call` rows, and its states are the single call's, bit for bit; with one it is a single call."""
+    torch.manual_seed(rows)
+    lstm = torch.nn.LSTM(48, 64, batch_first=True)
+    seq = torch.randn(rows, 16, 48) * 3
+    calls, hook = lstm_calls(lstm)
+    with torch_threads(threads):
+        with torch.no_grad():
+            whole = last_hidden(lstm, seq)
+            sliced = last_hidden(lstm, seq, per_call)
+        graded = last_hidden(lstm, seq, per_call)
+    hook.remove()
+    assert calls[1:-1] == [len(part) for part in torch.arange(rows).tensor_split(slices)] and calls[-1] == rows
+    assert max(calls[1:-1]) <= per_call and torch.equal(sliced, whole)
+    assert graded.requires_grad and torch.equal(graded.detach(), whole)
+
+
+def test_prediction_with_the_interaction_lstm_in_slices_is_the_same_bits(monkeypatch):
+    """The network's interaction LSTM in slices of 7 vehicles predicts exactly what it does in one call."""
+    model = make_model()
+    inputs = TensorBatch.from_batch(make_batch(16, seed=5), "cpu")
+    model.network.eval()
+    calls, hook = lstm_calls(model.network.interaction.lstm)
+    with torch.no_grad():
+        whole = model.network(inputs)
+        monkeypatch.setattr(bat_model, "INTERACTION_ROWS_PER_CALL", 7)
+        sliced = model.network(inputs)
+    hook.remove()
+    assert len(calls) > 2 and max(calls[1:]) <= 7 and sum(calls[1:]) == calls[0]
+    for name in ("mu", "sigma", "rho", "log_probs"):
+        assert torch.equal(getattr(sliced, name), getattr(whole, name))
+    assert torch.equal(sliced.extras["attention"], whole.extras["attention"])
 
 
 @pytest.mark.parametrize("cls", [BAT, BATCartesian])
