@@ -103,7 +103,8 @@ from benchmark.training import NetOutput, TensorBatch
 # BAT seed 2, first form) and 3.1e-5 m (converge ablations C and D, current form), and the rescored
 # tables render identically. Its recurrent products in oneDNN (`gate_product`) and the attention's
 # present-only projections left the 580,253 test forecasts of the three converge BATs trained on an
-# AMD EPYC unchanged bit for bit there.
+# AMD EPYC unchanged bit for bit there, and so did the doubled cell, the interaction LSTM in slices,
+# the present rows by index_select and the input projection in oneDNN (`input_projection`).
 NETWORK_VERSION = "3"
 NUM_BEHAVIOUR_FEATURES = 9      # degree, closeness, eigenvector, BLE x3, BIE x3 (bat.graph)
 NUM_MEASURES = len(graph.MEASURES)
@@ -475,8 +476,8 @@ def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor
     (alpha = 2). Doubling is exact in binary floating point, so these are the bits of the separate
     operations (c f + i tanh(g), then 2c), in fewer passes over the rows. The sigmoids run on whole
     contiguous buffers only: on a strided view torch's CPU sigmoid can take its scalar path, whose
-    last bit differs from the vectorised one. The recurrent products go to oneDNN where it runs
-    (`gate_product`).
+    last bit differs from the vectorised one. The input projection and the recurrent products go to
+    oneDNN where it runs (`input_projection`, `gate_product`).
     """
     if (lstm.num_layers != 1 or lstm.bidirectional or lstm.proj_size or not lstm.batch_first
             or not lstm.bias):
@@ -484,9 +485,10 @@ def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor
     size = lstm.hidden_size
     doubled = torch.ones(4 * size, dtype=step_input.dtype, device=step_input.device)
     doubled[2 * size:3 * size] = 2.0                     # torch's gate order: input, forget, cell, output
-    projected = torch.addmm(lstm.bias_ih_l0 + lstm.bias_hh_l0, step_input, lstm.weight_ih_l0.t()).mul_(doubled)
-    recurrent = lstm.weight_hh_l0 * doubled[:, None]                                   # (4 hidden, hidden)
     onednn = onednn_products(step_input)
+    bias = lstm.bias_ih_l0 + lstm.bias_hh_l0
+    projected = input_projection(step_input, lstm.weight_ih_l0, bias, onednn).mul_(doubled)
+    recurrent = lstm.weight_hh_l0 * doubled[:, None]                                   # (4 hidden, hidden)
     hidden = step_input.new_empty(len(step_input), steps, size)
     gates = projected.sigmoid()
     minus_one = step_input.new_full((), -1.0)
@@ -510,6 +512,14 @@ def onednn_products(x: Tensor) -> bool:
     whose torch has oneDNN enabled (`torch.backends.mkldnn.flags(enabled=False)` turns it off)."""
     return (x.device.type == "cpu" and x.dtype == torch.float32 and torch.backends.mkldnn.is_available()
             and torch.backends.mkldnn.enabled and hasattr(torch.ops.mkldnn, "_linear_pointwise"))
+
+
+def input_projection(x: Tensor, weight: Tensor, bias: Tensor, onednn: bool) -> Tensor:
+    """bias + x weight^T (S, 4H), from x (S, in), weight (4H, in), bias (4H,): oneDNN's product where
+    `onednn` (see `gate_product`), else torch.addmm's."""
+    if onednn:
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
+    return torch.addmm(bias, x, weight.t())
 
 
 def gate_product(previous: Tensor, projected: Tensor, weight: Tensor, gates: Tensor, onednn: bool) -> Tensor:
