@@ -249,7 +249,8 @@ def last_hidden(lstm: nn.LSTM, seq: Tensor, rows_per_call: int | None = None) ->
     """Final hidden state (S, hidden) of `lstm` over a batch-first sequence (S, H, in).
 
     Without a gradient, sequences of more than `rows_per_call` rows go through in the fewest equal
-    slices of at most that many (rows are independent: the same states, bit for bit on the CPU).
+    slices of at most that many (rows are independent: the same states, bit for bit with oneDNN's
+    LSTM on the processor measured, to rounding where another batch size takes another kernel).
     """
     if rows_per_call is None or len(seq) <= rows_per_call or torch.is_grad_enabled():
         _, (h_n, _) = lstm(seq)

@@ -431,9 +431,10 @@ def lstm_calls(lstm):
 
 @pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize(("rows", "per_call", "slices"), [(1000, 512, 2), (1025, 512, 3), (600, 100, 6), (5, 512, 1)])
-def test_last_hidden_in_slices_is_one_call_bit_for_bit(rows, per_call, slices, threads):
+def test_last_hidden_in_slices_is_the_single_call(rows, per_call, slices, threads):
     """Without a gradient a long batch goes through the LSTM in the fewest equal slices of at most
-    `per_call` rows, and its states are the single call's, bit for bit; with one it is a single call."""
+    `per_call` rows, and its states are the single call's (to float32 rounding: another batch size
+    may take another kernel; on the processors measured, bit for bit); with one it is a single call."""
     torch.manual_seed(rows)
     lstm = torch.nn.LSTM(48, 64, batch_first=True)
     seq = torch.randn(rows, 16, 48) * 3
@@ -445,12 +446,14 @@ def test_last_hidden_in_slices_is_one_call_bit_for_bit(rows, per_call, slices, t
         graded = last_hidden(lstm, seq, per_call)
     hook.remove()
     assert calls[1:-1] == [len(part) for part in torch.arange(rows).tensor_split(slices)] and calls[-1] == rows
-    assert max(calls[1:-1]) <= per_call and torch.equal(sliced, whole)
-    assert graded.requires_grad and torch.equal(graded.detach(), whole)
+    assert max(calls[1:-1]) <= per_call
+    torch.testing.assert_close(sliced, whole, rtol=0, atol=1e-6)
+    torch.testing.assert_close(graded.detach(), whole, rtol=0, atol=1e-6)
+    assert graded.requires_grad
 
 
-def test_prediction_with_the_interaction_lstm_in_slices_is_the_same_bits(monkeypatch):
-    """The network's interaction LSTM in slices of 7 vehicles predicts exactly what it does in one call."""
+def test_prediction_with_the_interaction_lstm_in_slices_is_the_single_calls(monkeypatch):
+    """The network's interaction LSTM in slices of 7 vehicles predicts what it does in one call."""
     model = make_model()
     inputs = TensorBatch.from_batch(make_batch(16, seed=5), "cpu")
     model.network.eval()
@@ -462,8 +465,8 @@ def test_prediction_with_the_interaction_lstm_in_slices_is_the_same_bits(monkeyp
     hook.remove()
     assert len(calls) > 2 and max(calls[1:]) <= 7 and sum(calls[1:]) == calls[0]
     for name in ("mu", "sigma", "rho", "log_probs"):
-        assert torch.equal(getattr(sliced, name), getattr(whole, name))
-    assert torch.equal(sliced.extras["attention"], whole.extras["attention"])
+        torch.testing.assert_close(getattr(sliced, name), getattr(whole, name), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(sliced.extras["attention"], whole.extras["attention"], rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("cls", [BAT, BATCartesian])
