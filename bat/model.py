@@ -614,20 +614,20 @@ class BATNetwork(nn.Module):
     def encode(self, inputs: TensorBatch) -> tuple[Tensor, Tensor | None]:
         """Fused context (B, fusion_size) and the attention weights (B, G) or None."""
         parts, attention = [self.position(inputs.hist)], None
+        with_ego = with_ego_mask(inputs.nbr_mask)                                        # (B, 1+G)
         if not self.cfg.interaction_reads_behaviour:
             if self.behaviour is not None:
                 parts.append(self.behaviour_vector(inputs))
             behaviour = None
         else:
             # one feature pass serves both modules: the ego is the first present vehicle of each row
-            with_ego = with_ego_mask(inputs.nbr_mask)
             behaviour = self.graph_features.of_vehicles(inputs, with_ego)                # (P, H, 9)
             per_row = with_ego.sum(1)
             parts.append(self.behaviour(behaviour[per_row.cumsum(0) - per_row]))
         if self.interaction is not None:
             present = inputs.nbr_mask
             vehicles = torch.cat([inputs.hist.unsqueeze(1), inputs.nbrs], 1)      # (B, 1+G, H, 2)
-            encodings = self.interaction(vehicles, with_ego_mask(present), behaviour)
+            encodings = self.interaction(vehicles, with_ego, behaviour)
             ego, neighbours = encodings[:, 0], encodings[:, 1:]
             if self.priority is not None:
                 pooled, attention = self.priority(ego, neighbours, present)
