@@ -509,8 +509,9 @@ def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor
 
 
 def onednn_products(x: Tensor) -> bool:
-    """Whether `gate_product` takes oneDNN's matrix product for tensors like `x`: float32 on a CPU
-    whose torch has oneDNN enabled (`torch.backends.mkldnn.flags(enabled=False)` turns it off)."""
+    """Whether `input_projection` and `gate_product` take oneDNN's matrix products for tensors like
+    `x`: float32 on a CPU whose torch has oneDNN enabled (`torch.backends.mkldnn.flags(enabled=False)`
+    turns it off)."""
     return (x.device.type == "cpu" and x.dtype == torch.float32 and torch.backends.mkldnn.is_available()
             and torch.backends.mkldnn.enabled and hasattr(torch.ops.mkldnn, "_linear_pointwise"))
 
