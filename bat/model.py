@@ -454,15 +454,16 @@ class ManeuverDecoder(nn.Module):
         step_input = self.mlp(per_mode).reshape(B * K, -1)
         if torch.is_grad_enabled():
             hidden, _ = self.lstm(step_input.unsqueeze(1).expand(B * K, T, -1))
+            raw = self.out(hidden)                                                   # (B K, T, 5)
         else:
-            hidden = constant_input_lstm(self.lstm, step_input, T)
-        raw = self.out(hidden).reshape(B, K, T, 5)
-        return self.lat_head(fused), self.lon_head(fused), raw
+            raw = self.out(constant_input_lstm(self.lstm, step_input, T)).transpose(0, 1)
+        return self.lat_head(fused), self.lon_head(fused), raw.reshape(B, K, T, 5).contiguous()
 
 
 def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor:
-    """Hidden states (S, steps, hidden) of a one-layer batch-first `lstm` fed the same input
-    (S, in) at every step, from zero states: `lstm` over the repeated input, to float32 rounding.
+    """Hidden states (steps, S, hidden), step-major, of a one-layer batch-first `lstm` fed the same
+    input (S, in) at every step, from zero states: `lstm` over the repeated input, transposed, to
+    float32 rounding.
 
     The decoder's input is one vector repeated over the future, so its projection W_ih x + b_ih +
     b_hh is taken once instead of once per step (half the LSTM's arithmetic at decoder_hidden = in =
@@ -472,13 +473,16 @@ def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor
     costs about three sigmoids. Used where no gradient is taken.
 
     The steps share their cell, the cell's tanh and the output buffers, so the hidden states are not
-    copied into the output at the end. The cell is carried doubled, 2c, so that its sigmoid is the
-    cell's tanh; the tanh 2 s - 1 of a sigmoid s and the update 2c f + 2 i tanh(g) are one `add` each
-    (alpha = 2). Doubling is exact in binary floating point, so these are the bits of the separate
-    operations (c f + i tanh(g), then 2c), in fewer passes over the rows. The sigmoids run on whole
-    contiguous buffers only: on a strided view torch's CPU sigmoid can take its scalar path, whose
-    last bit differs from the vectorised one. The input projection and the recurrent products go to
-    oneDNN where it runs (`input_projection`, `gate_product`).
+    copied into the output at the end. The output is step-major so that each step writes, and the
+    next step's product reads, one contiguous block (a strided sample-major view cost the product a
+    copy and the write a strided pass, about 3 % of the recurrence). The cell is carried doubled,
+    2c, so that its sigmoid is the cell's tanh; the tanh 2 s - 1 of a sigmoid s and the update
+    2c f + 2 i tanh(g) are one `add` each (alpha = 2). Doubling is exact in binary floating point,
+    so these are the bits of the separate operations (c f + i tanh(g), then 2c), in fewer passes
+    over the rows. The sigmoids run on whole contiguous buffers only: on a strided view torch's CPU
+    sigmoid can take its scalar path, whose last bit differs from the vectorised one. The input
+    projection and the recurrent products go to oneDNN where it runs (`input_projection`,
+    `gate_product`).
     """
     if (lstm.num_layers != 1 or lstm.bidirectional or lstm.proj_size or not lstm.batch_first
             or not lstm.bias):
@@ -490,13 +494,13 @@ def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor
     bias = lstm.bias_ih_l0 + lstm.bias_hh_l0
     projected = input_projection(step_input, lstm.weight_ih_l0, bias, onednn).mul_(doubled)
     recurrent = lstm.weight_hh_l0 * doubled[:, None]                                   # (4 hidden, hidden)
-    hidden = step_input.new_empty(len(step_input), steps, size)
+    hidden = step_input.new_empty(steps, len(step_input), size)
     gates = projected.sigmoid()
     minus_one = step_input.new_full((), -1.0)
     twice_cell, tanh_cell = None, step_input.new_empty(len(step_input), size)
     for step in range(steps):
         if step:
-            gates = gate_product(hidden[:, step - 1], projected, recurrent, gates, onednn).sigmoid_()
+            gates = gate_product(hidden[step - 1], projected, recurrent, gates, onednn).sigmoid_()
         in_gate, forget_gate, cell_gate, out_gate = gates.unsafe_chunk(4, 1)
         cell_input = in_gate.mul_(torch.add(minus_one, cell_gate, alpha=2.0, out=cell_gate))  # i tanh(g)
         if twice_cell is None:
@@ -504,7 +508,7 @@ def constant_input_lstm(lstm: nn.LSTM, step_input: Tensor, steps: int) -> Tensor
         else:
             twice_cell.mul_(forget_gate).add_(cell_input, alpha=2.0)
         torch.add(minus_one, torch.sigmoid(twice_cell, out=tanh_cell), alpha=2.0, out=tanh_cell)
-        torch.mul(out_gate, tanh_cell, out=hidden[:, step])                           # o tanh(c)
+        torch.mul(out_gate, tanh_cell, out=hidden[step])                              # o tanh(c)
     return hidden
 
 

@@ -314,11 +314,12 @@ def test_constant_input_lstm_is_the_lstm_fed_its_input_at_every_step():
     lstm = torch.nn.LSTM(24, 16, batch_first=True)
     step_input = torch.randn(40, 24)
     with torch.no_grad():
-        got = constant_input_lstm(lstm, step_input, 25)
+        step_major = constant_input_lstm(lstm, step_input, 25)
         default, _ = lstm(step_input.unsqueeze(1).expand(40, 25, 24))
         with onednn_off():
             native, _ = lstm(step_input.unsqueeze(1).expand(40, 25, 24))
-    assert got.shape == (40, 25, 16)
+    assert step_major.shape == (25, 40, 16) and step_major.is_contiguous()
+    got = step_major.transpose(0, 1)
     torch.testing.assert_close(got, default, rtol=0, atol=1e-6)
     torch.testing.assert_close(got, native, rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="one-layer"):
@@ -361,8 +362,8 @@ def test_constant_input_lstm_in_place_is_the_allocating_form_bit_for_bit(rows, w
     with torch.no_grad(), torch_threads(threads), onednn_off():
         assert not onednn_products(step_input)
         got, expected = constant_input_lstm(lstm, step_input, 25), allocating_recurrence(lstm, step_input, 25)
-    assert got.shape == (rows, 25, size) and got.is_contiguous()
-    assert torch.equal(got, expected)
+    assert got.shape == (25, rows, size) and got.is_contiguous()
+    assert torch.equal(got.transpose(0, 1), expected)
 
 
 @pytest.mark.skipif(not onednn_products(torch.zeros(1)), reason="this torch has no oneDNN CPU products")
@@ -378,8 +379,31 @@ def test_constant_input_lstm_in_onednn_is_the_addmm_form_to_rounding(rows, width
         got = constant_input_lstm(lstm, step_input, 25)
         with onednn_off():
             expected = constant_input_lstm(lstm, step_input, 25)
-    assert got.shape == (rows, 25, size) and got.is_contiguous()
+    assert got.shape == (25, rows, size) and got.is_contiguous()
     torch.testing.assert_close(got, expected, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_decoder_without_gradient_gives_the_lstm_path_forecast_in_sample_major_order(threads):
+    """The no-gradient decoder (step-major recurrence, out head over its rows, then transposed) gives
+    the raw outputs of the gradient path (nn.LSTM, sample-major), to float32 rounding, in the same
+    contiguous (B, K, T, 5) layout; and the head over step-major rows is the head over the same rows
+    sample-major (a matrix product's rows are independent)."""
+    torch.manual_seed(threads)
+    cfg = BATConfig(num_lat=3, num_lon=2, fut_len=25)
+    decoder = bat_model.ManeuverDecoder(cfg)
+    fused = torch.randn(128, cfg.fusion_size)
+    with torch_threads(threads):
+        _, _, with_grad = decoder(fused)
+        with torch.no_grad():
+            _, _, raw = decoder(fused)
+            step_input = decoder.mlp(torch.cat([fused.unsqueeze(1).expand(128, 6, -1),
+                                                decoder.mode_onehots.expand(128, 6, -1)], -1)).reshape(768, -1)
+            hidden = constant_input_lstm(decoder.lstm, step_input, 25)
+            sample_major = decoder.out(hidden.transpose(0, 1).contiguous()).reshape(128, 6, 25, 5)
+    assert raw.shape == (128, 6, 25, 5) and raw.is_contiguous()
+    torch.testing.assert_close(raw, with_grad.detach(), rtol=0, atol=1e-5)
+    torch.testing.assert_close(raw, sample_major, rtol=0, atol=1e-6)
 
 
 def test_onednn_products_only_for_float32_on_the_cpu_with_onednn_on():
