@@ -7,9 +7,11 @@
   them and `FIRST_IMPLEMENTATION` options, which build the grid graph with numpy inside every
   forward pass. Both carry CS-LSTM's samples/s on the same batches as baseline (ratio = BAT /
   CS-LSTM); "bat inference vs cslstm-m" compares the prediction with CS-LSTM(M)'s, which decodes
-  the same six maneuver modes (CS-LSTM decodes one). All are `benchmark.perf_tools.interleaved_rates`:
+  the same six maneuver modes (CS-LSTM decodes one). All are `benchmark.perf_tools.interleaved_passes`:
   network compute on tensors built before the clock, and `predict` on numpy batches, each the
-  fastest of three passes after a warm-up pass, the models' passes taken in turns.
+  fastest of five passes after a warm-up pass, the models' passes taken in turns; the ratio figures
+  also carry the ratio of each round's pair of passes (`rounds`), whose spread shows how far a ratio
+  can be read on a machine whose speed moves.
 - "bat prediction arithmetic vs cslstm": the floating-point operations of one predicted sample
   (`benchmark.perf_tools.prediction_flops`, counted, not timed) of BAT and of CS-LSTM, and
   "... arithmetic rate": those counts times the inference samples/s, the FLOP/s each achieves.
@@ -45,11 +47,12 @@ from benchmark.perf import Figure, PerfSettings
 from benchmark.perf_tools import (
     best_time,
     generated_split,
-    interleaved_rates,
+    interleaved_passes,
     make_model,
     pipeline_figures,
     pipeline_run,
     prediction_flops,
+    round_ratios,
     synchronise,
 )
 from benchmark.protocol import Protocol
@@ -58,6 +61,7 @@ from benchmark.testing import synthetic_batch
 COMPARED_WITH = "cslstm"
 SAME_MODES = "cslstm-m"      # CS-LSTM(M): a mixture over the same six maneuver modes as BAT's
 FIRST = "bat (first implementation)"
+ROUNDS = 5                   # timed rounds of passes in turns: the ratio figures carry each round's ratio
 
 
 def load_note() -> str | None:
@@ -92,9 +96,10 @@ def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
         built.append((model, list(ArraySampleSet(batch).batches(model.settings()["batch_size"]))))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        measured = interleaved_rates(built)
+        measured = interleaved_passes(built, ROUNDS)
         flops = {run[0]: prediction_flops(model, batches[0]) for run, (model, batches) in zip(runs, built, strict=True)}
-    rates = {run[0]: rate for run, rate in zip(runs, measured, strict=True)}
+    passes = {run[0]: [(n, seconds) for seconds in both] for run, (n, both) in zip(runs, measured, strict=True)}
+    rates = {label: tuple(n / min(seconds) for n, seconds in kinds) for label, kinds in passes.items()}
     note = load_note()
     figures = []
     for label, _, _, _ in runs:
@@ -106,13 +111,15 @@ def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
                 base = rates[COMPARED_WITH][i]
                 detail = f"baseline: {COMPARED_WITH} {what}, same {n_samples} synthetic samples"
                 figures.append(Figure(f"{label} {what}", value, "samples/s", baseline=base, ratio=value / base,
-                                      note="; ".join(filter(None, [detail, note]))))
+                                      note="; ".join(filter(None, [detail, note])),
+                                      rounds=round_ratios(passes[label][i], passes[COMPARED_WITH][i])))
             else:
                 figures.append(Figure(f"{label} {what}", value, "samples/s", note=note))
     if SAME_MODES in rates:
         value, base = rates["bat"][1], rates[SAME_MODES][1]
         figures.append(Figure(f"bat inference vs {SAME_MODES} (both decode all six maneuver modes)", value,
                               "samples/s", baseline=base, ratio=value / base,
+                              rounds=round_ratios(passes["bat"][1], passes[SAME_MODES][1]),
                               note="; ".join(filter(None, [f"baseline: {SAME_MODES} inference, same {n_samples} "
                                                            "synthetic samples", note]))))
     if COMPARED_WITH in rates:

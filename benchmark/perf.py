@@ -36,6 +36,8 @@ ENTRY_POINT_GROUP = "bench.perf"
 @dataclass(frozen=True)
 class Figure(Mapping):
     """One measured figure. value and baseline are finite numbers in `unit`; note is free text.
+    rounds, where two implementations were timed in turns: the ratio of each round's pair of passes
+    (a shared machine's speed moves between rounds; their spread says how far `ratio` can be read).
 
     Also a read-only mapping of the keys `to_dict` gives (fig["value"], set(fig)), as figures were
     plain dicts before.
@@ -47,6 +49,7 @@ class Figure(Mapping):
     baseline: float | None = None
     ratio: float | None = None
     note: str | None = None
+    rounds: tuple[float, ...] | None = None
 
     def __post_init__(self):
         for key in ("value", "baseline", "ratio"):
@@ -61,10 +64,21 @@ class Figure(Mapping):
             raise BenchError(f"perf figure {self.name!r}: name and unit must be non-empty")
         if (self.baseline is None) != (self.ratio is None):
             raise BenchError(f"perf figure '{self.name}': baseline and ratio go together")
+        if self.rounds is not None:
+            if self.ratio is None or isinstance(self.rounds, str | bytes) or not len(self.rounds):
+                raise BenchError(f"perf figure '{self.name}': rounds are a non-empty list of ratios, "
+                                 "given with a ratio")
+            if not all(isinstance(r, int | float | np.number) and not isinstance(r, bool)
+                       and math.isfinite(float(r)) for r in self.rounds):
+                raise BenchError(f"perf figure '{self.name}': rounds {list(self.rounds)!r} are not all finite numbers")
+            object.__setattr__(self, "rounds", tuple(float(r) for r in self.rounds))
 
     def to_dict(self) -> dict:
-        """{name, value, unit} plus baseline, ratio and note where set (the `--json` line)."""
-        return {k: v for k, v in asdict(self).items() if v is not None or k in ("name", "value", "unit")}
+        """{name, value, unit} plus baseline, ratio, note and rounds where set (the `--json` line)."""
+        entry = {k: v for k, v in asdict(self).items() if v is not None or k in ("name", "value", "unit")}
+        if "rounds" in entry:
+            entry["rounds"] = list(entry["rounds"])
+        return entry
 
     def __getitem__(self, key):
         return self.to_dict()[key]
@@ -86,7 +100,11 @@ class Figure(Mapping):
 
     def text(self) -> str:
         """The line `bench perf` prints without --json."""
-        extra = f"  (baseline {self.baseline:.4g}, ratio {self.ratio:.2f}x)" if self.ratio is not None else ""
+        spread = ""
+        if self.rounds:
+            low, high, middle = min(self.rounds), max(self.rounds), float(np.median(self.rounds))
+            spread = f", rounds {low:.2f}-{high:.2f}x (median {middle:.2f}x)"
+        extra = f"  (baseline {self.baseline:.4g}, ratio {self.ratio:.2f}x{spread})" if self.ratio is not None else ""
         return f"{self.name}: {self.value:.4g} {self.unit}{extra}"
 
 

@@ -70,25 +70,39 @@ def neural_perf_figures(model_classes, n_samples: int = 1024, seed: int = 0, pro
 
 
 def interleaved_rates(runs: list, repeats: int = 3) -> list[tuple[float, float]]:
-    """(training, inference) samples/s of each built (model, batches) pair, batches being numpy Batches.
+    """(training, inference) samples/s of each built (model, batches) pair, batches being numpy Batches:
+    the fastest of the `interleaved_passes` of each."""
+    return [(n / min(train), n / min(predict)) for n, (train, predict) in interleaved_passes(runs, repeats)]
+
+
+def interleaved_passes(runs: list, repeats: int = 3) -> list[tuple[int, tuple[list[float], list[float]]]]:
+    """(samples, (training pass seconds, inference pass seconds)) of each built (model, batches) pair,
+    batches being numpy Batches, one time per round.
 
     Training times network compute (forward, loss, backward, clipping, optimiser step) on tensors
     built before the clock; inference times `predict`. Each is one untimed pass over every batch
-    (allocator, thread pool and caches warm), then the fastest of `repeats` timed passes: a single
-    short pass after one warm-up step moved by a quarter between idle runs. The models take their
-    timed passes in turns (every model's training pass, then every model's inference pass, `repeats`
-    rounds): a slow spell of a shared machine then falls on all of them, so the ratios between
-    models move less than the rates."""
+    (allocator, thread pool and caches warm), then `repeats` timed passes: a single short pass after
+    one warm-up step moved by a quarter between idle runs. The models take their timed passes in
+    turns (every model's training pass, then every model's inference pass, `repeats` rounds): a slow
+    spell of a shared machine then falls on all of them, so the ratios between models move less than
+    the rates, and a round's passes can be compared with each other (`round_ratios`)."""
     passes = [_timed_passes(model, batches) for model, batches in runs]
-    best = [[math.inf, math.inf] for _ in runs]
+    times = [([], []) for _ in runs]
     for kind in (0, 1):
         for run_passes in passes:
             run_passes[kind]()                      # warm-up
         for _ in range(repeats):
             for i, run_passes in enumerate(passes):
-                best[i][kind] = min(best[i][kind], best_time(run_passes[kind], 1))
+                times[i][kind].append(best_time(run_passes[kind], 1))
     sizes = [sum(len(b) for b in batches) for _, batches in runs]
-    return [(n / train, n / predict) for n, (train, predict) in zip(sizes, best, strict=True)]
+    return list(zip(sizes, times, strict=True))
+
+
+def round_ratios(measured: tuple[int, list[float]], baseline: tuple[int, list[float]]) -> list[float]:
+    """Samples/s ratio of `measured` to `baseline` in each round, each given as (samples, seconds per
+    round) of one kind of `interleaved_passes`."""
+    (n, seconds), (base_n, base_seconds) = measured, baseline
+    return [(n / t) / (base_n / b) for t, b in zip(seconds, base_seconds, strict=True)]
 
 
 def _timed_passes(model: TorchPredictor, batches: list) -> tuple:

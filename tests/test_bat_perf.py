@@ -13,10 +13,12 @@ def test_bat_perf_figures_compare_both_bats_with_cslstm_on_the_same_batches():
         fig = figures[name]
         assert fig.unit == "samples/s" and fig.value > 0 and fig.baseline > 0
         assert fig.ratio == fig.value / fig.baseline and "baseline: cslstm" in fig.note
+        # the ratio of the fastest passes lies between the rounds' ratios (each round pairs two passes)
+        assert len(fig.rounds) == 5 and min(fig.rounds) * (1 - 1e-12) <= fig.ratio <= max(fig.rounds) * (1 + 1e-12)
     assert "cslstm training" in figures
     same = figures["bat inference vs cslstm-m (both decode all six maneuver modes)"]
     assert same.value == figures["bat inference"].value and same.ratio == same.value / same.baseline
-    assert "baseline: cslstm-m inference" in same.note
+    assert "baseline: cslstm-m inference" in same.note and len(same.rounds) == 5
     counts = figures["bat prediction arithmetic vs cslstm (floating-point operations per predicted sample, counted)"]
     rate = figures["bat prediction arithmetic rate vs cslstm (counted operations x inference samples/s)"]
     assert counts.unit == "MFLOP/sample" and counts.value > counts.baseline > 0

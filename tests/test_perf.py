@@ -46,6 +46,19 @@ def test_figure_refuses_nan_and_half_comparisons():
     assert fig["ratio"] == 1.5 and set(Figure("y", 1, "s")) == {"name", "value", "unit"}
 
 
+def test_figure_rounds_are_finite_ratios_beside_a_ratio_and_print_their_spread():
+    fig = Figure("x", 3, "samples/s", baseline=2, ratio=1.5, rounds=[1.25, 1.5, 2])
+    assert fig.rounds == (1.25, 1.5, 2.0) and fig.to_dict()["rounds"] == [1.25, 1.5, 2.0]
+    assert Figure.from_dict(fig.to_dict()) == fig
+    assert fig.text() == "x: 3 samples/s  (baseline 2, ratio 1.50x, rounds 1.25-2.00x (median 1.50x))"
+    for bad, match in (({"rounds": [1.0]}, "given with a ratio"),
+                       ({"baseline": 2, "ratio": 1.5, "rounds": []}, "non-empty"),
+                       ({"baseline": 2, "ratio": 1.5, "rounds": [1.0, float("inf")]}, "not all finite"),
+                       ({"baseline": 2, "ratio": 1.5, "rounds": [True]}, "not all finite")):
+        with pytest.raises(BenchError, match=match):
+            Figure("x", 3, "samples/s", **bad)
+
+
 def _registered(monkeypatch, **providers):
     monkeypatch.setattr(perf, "groups", lambda: {name: (lambda p=p: p) for name, p in providers.items()})
 

@@ -6,14 +6,17 @@ import numpy as np
 import pytest
 import torch
 
+from benchmark import perf_tools
 from benchmark.contracts import FitContext
 from benchmark.perf import Figure
 from benchmark.perf_tools import (
     generated_split,
+    interleaved_passes,
     interleaved_rates,
     pipeline_figures,
     pipeline_run,
     prediction_flops,
+    round_ratios,
 )
 from benchmark.prefetch import Prefetcher, pin
 from benchmark.protocol import Protocol
@@ -184,6 +187,30 @@ def test_interleaved_rates_take_the_models_passes_in_turns():
     for kind, part in (("train", calls[:12]), ("predict", calls[12:])):
         assert part == [(kind, n) for n in one_round] * 3
     assert len(calls) == 24
+
+
+def test_round_ratios_divide_the_samples_per_second_of_each_round():
+    # 10 samples in 1 s and 2 s against 20 samples in 1 s and 4 s: 10/20 and 5/5
+    assert round_ratios((10, [1.0, 2.0]), (20, [1.0, 4.0])) == [0.5, 1.0]
+    with pytest.raises(ValueError):
+        round_ratios((10, [1.0, 2.0]), (20, [1.0]))
+
+
+def test_interleaved_passes_time_each_round_and_rates_take_the_fastest(monkeypatch):
+    protocol = Protocol()
+    runs = []
+    for seed in (0, 1):
+        model = HistoryLSTM(FitContext(protocol, progress=False))
+        model.network = model.build_network()
+        runs.append((model, [synthetic_batch(3 + seed, protocol, seed)]))
+    clock = iter(range(1000))
+    monkeypatch.setattr(perf_tools, "best_time", lambda run, repeats: (run(), float(next(clock)))[1])
+    passes = interleaved_passes(runs, repeats=3)
+    # after the warm-ups, rounds alternate the two models: training 0..5, then inference 6..11
+    assert passes == [(3, ([0.0, 2.0, 4.0], [6.0, 8.0, 10.0])), (4, ([1.0, 3.0, 5.0], [7.0, 9.0, 11.0]))]
+    clock = iter([4.0, 2.0, 1.0, 8.0, 2.0, 4.0, 3.0, 1.0])
+    rates = interleaved_rates(runs, repeats=2)
+    assert rates == [(3 / 1.0, 3 / 2.0), (4 / 2.0, 4 / 1.0)]
 
 
 def test_prediction_flops_refuse_lstms_they_cannot_count():
