@@ -65,7 +65,7 @@ class Figure(Mapping):
         if (self.baseline is None) != (self.ratio is None):
             raise BenchError(f"perf figure '{self.name}': baseline and ratio go together")
         if self.rounds is not None:
-            if self.ratio is None or isinstance(self.rounds, str | bytes) or not len(self.rounds):
+            if self.ratio is None or not isinstance(self.rounds, list | tuple) or not self.rounds:
                 raise BenchError(f"perf figure '{self.name}': rounds are a non-empty list of ratios, "
                                  "given with a ratio")
             if not all(isinstance(r, int | float | np.number) and not isinstance(r, bool)

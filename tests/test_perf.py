@@ -53,6 +53,7 @@ def test_figure_rounds_are_finite_ratios_beside_a_ratio_and_print_their_spread()
     assert fig.text() == "x: 3 samples/s  (baseline 2, ratio 1.50x, rounds 1.25-2.00x (median 1.50x))"
     for bad, match in (({"rounds": [1.0]}, "given with a ratio"),
                        ({"baseline": 2, "ratio": 1.5, "rounds": []}, "non-empty"),
+                       ({"baseline": 2, "ratio": 1.5, "rounds": 1.5}, "non-empty"),
                        ({"baseline": 2, "ratio": 1.5, "rounds": [1.0, float("inf")]}, "not all finite"),
                        ({"baseline": 2, "ratio": 1.5, "rounds": [True]}, "not all finite")):
         with pytest.raises(BenchError, match=match):
