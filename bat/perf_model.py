@@ -46,6 +46,7 @@ from benchmark.contracts import ArraySampleSet, Batch
 from benchmark.perf import Figure, PerfSettings
 from benchmark.perf_tools import (
     best_time,
+    fastest_rates,
     generated_split,
     interleaved_passes,
     make_model,
@@ -98,8 +99,8 @@ def bat_perf_figures(n_samples: int = 1024, seed: int = 0, device: str = "cpu",
         warnings.simplefilter("ignore")
         measured = interleaved_passes(built, ROUNDS)
         flops = {run[0]: prediction_flops(model, batches[0]) for run, (model, batches) in zip(runs, built, strict=True)}
+    rates = {run[0]: rate for run, rate in zip(runs, fastest_rates(measured), strict=True)}
     passes = {run[0]: [(n, seconds) for seconds in both] for run, (n, both) in zip(runs, measured, strict=True)}
-    rates = {label: tuple(n / min(seconds) for n, seconds in kinds) for label, kinds in passes.items()}
     note = load_note()
     figures = []
     for label, _, _, _ in runs:

@@ -72,7 +72,12 @@ def neural_perf_figures(model_classes, n_samples: int = 1024, seed: int = 0, pro
 def interleaved_rates(runs: list, repeats: int = 3) -> list[tuple[float, float]]:
     """(training, inference) samples/s of each built (model, batches) pair, batches being numpy Batches:
     the fastest of the `interleaved_passes` of each."""
-    return [(n / min(train), n / min(predict)) for n, (train, predict) in interleaved_passes(runs, repeats)]
+    return fastest_rates(interleaved_passes(runs, repeats))
+
+
+def fastest_rates(passes: list) -> list[tuple[float, float]]:
+    """(training, inference) samples/s of the fastest pass of each run of `interleaved_passes`."""
+    return [(n / min(train), n / min(predict)) for n, (train, predict) in passes]
 
 
 def interleaved_passes(runs: list, repeats: int = 3) -> list[tuple[int, tuple[list[float], list[float]]]]:
